@@ -25,3 +25,24 @@ ingest:
       test: [S021, S022, S023, S024, S025]
   exo:
     target_rate_hz: 100
+
+# Heel-strike detection from a predicted phase and event matching (gaittools.metrics).
+metrics:
+  hs_tolerance_s: 0.08
+
+# Functional IMU alignment (gaittools.align).
+align: {}
+
+# Causal windows and normalization (gaittools.windows).
+windows:
+  length: 120
+
+# Architectures (gaittools.models): one block per architecture.
+models: {}
+
+# Pre-training on healthy gait (gaittools.pretrain).
+pretrain:
+  archs:
+    - lstm
+    - tcn
+    - transformer

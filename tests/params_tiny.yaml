@@ -1,0 +1,48 @@
+# The tiny params set of the test suite: the same keys as params.yaml, sizes cut so the suite runs in minutes.
+seed: 20261213
+
+data:
+  source: synthetic          # synthetic: the simulate stage writes data/raw; real: bring your own files
+  raw_nonan: data/raw/nonan
+  raw_exo: data/raw/exo
+  truth: data/raw/truth
+  interim_nonan: data/interim/nonan.parquet
+  interim_exo: data/interim/exo.parquet
+
+# The synthetic cohort (gaittools.simulate). Owned by the simulator; see gaittools/simulate.
+simulate:
+  n_healthy: 25
+
+ingest:
+  nonan:
+    side: right
+    target_rate_hz: 100
+    lowpass_hz: 10.0
+    lowpass_order: 4
+    split:                      # participants of each pre-training split (GaitPrint ids)
+      train: [S001, S002, S003, S004, S005, S006, S007, S008, S009, S010, S011, S012, S013, S014, S015]
+      val: [S016, S017, S018, S019, S020]
+      test: [S021, S022, S023, S024, S025]
+  exo:
+    target_rate_hz: 100
+
+# Heel-strike detection from a predicted phase and event matching (gaittools.metrics).
+metrics:
+  hs_tolerance_s: 0.08
+
+# Functional IMU alignment (gaittools.align).
+align: {}
+
+# Causal windows and normalization (gaittools.windows).
+windows:
+  length: 120
+
+# Architectures (gaittools.models): one block per architecture.
+models: {}
+
+# Pre-training on healthy gait (gaittools.pretrain).
+pretrain:
+  archs:
+    - lstm
+    - tcn
+    - transformer

@@ -31,3 +31,16 @@ def get(params: dict[str, Any], dotted: str) -> Any:
             raise KeyError(f"params: missing key {dotted!r} (no {key!r} under {where})")
         node = node[key]
     return node
+
+
+def raw_dirs(params: dict[str, Any]) -> dict[str, Path]:
+    """The raw input folders the ingestion reads, chosen by ``data.source``.
+
+    ``synthetic`` → the simulate stage's output (``data.synthetic.*``); ``real`` → the user's files
+    (``data.real.*``). Returns ``{"nonan": Path, "exo": Path}``.
+    """
+    source = get(params, "data.source")
+    if source not in ("synthetic", "real"):
+        raise ValueError(f"params: data.source must be 'synthetic' or 'real', got {source!r}")
+    section = get(params, f"data.{source}")
+    return {"nonan": Path(section["nonan"]), "exo": Path(section["exo"])}

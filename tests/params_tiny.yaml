@@ -2,10 +2,14 @@
 seed: 20261213
 
 data:
-  source: synthetic          # synthetic: the simulate stage writes data/raw; real: bring your own files
-  raw_nonan: data/raw/nonan
-  raw_exo: data/raw/exo
-  truth: data/raw/truth
+  source: synthetic          # synthetic: ingest the simulated cohort; real: ingest your own files in data/raw/
+  synthetic:                 # written by the simulate stage
+    nonan: data/synthetic/nonan
+    exo: data/synthetic/exo
+    truth: data/synthetic/truth
+  real:                      # drop GaitPrint CSVs and exoskeleton logs here (docs/formats.md)
+    nonan: data/raw/nonan
+    exo: data/raw/exo
   interim_nonan: data/interim/nonan.parquet
   interim_exo: data/interim/exo.parquet
 

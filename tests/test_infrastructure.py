@@ -1,0 +1,59 @@
+"""Atomic writes and params loading."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from gaittools import _atomic
+from gaittools.params import get, load_params, raw_dirs
+
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "out.json"
+    with pytest.raises(RuntimeError):
+        with _atomic.atomic_path(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("boom")
+    assert not target.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_atomic_write_replaces_file_and_directory(tmp_path):
+    _atomic.write_json(tmp_path / "a.json", {"b": 1, "a": 2})
+    assert json.loads((tmp_path / "a.json").read_text()) == {"a": 2, "b": 1}
+    _atomic.write_json(tmp_path / "a.json", {"c": 3})
+    assert json.loads((tmp_path / "a.json").read_text()) == {"c": 3}
+    for value in ("one", "two"):
+        with _atomic.atomic_path(tmp_path / "d") as tmp:
+            tmp.mkdir()
+            (tmp / "f.txt").write_text(value)
+    assert (tmp_path / "d" / "f.txt").read_text() == "two"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "d"]
+
+
+def test_write_json_refuses_nan(tmp_path):
+    with pytest.raises(ValueError):
+        _atomic.write_json(tmp_path / "x.json", {"x": float("nan")})
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_params_errors_name_the_key_and_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.yaml"):
+        load_params(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("- 1\n- 2\n")
+    with pytest.raises(ValueError, match="bad.yaml"):
+        load_params(bad)
+    with pytest.raises(KeyError, match="ingest.nonan.missing"):
+        get({"ingest": {"nonan": {}}}, "ingest.nonan.missing")
+    with pytest.raises(ValueError, match="data.source"):
+        raw_dirs({"data": {"source": "other"}})
+
+
+def test_both_params_files_have_the_same_sections(tiny_params):
+    full = load_params(Path(__file__).parent.parent / "params.yaml")
+    assert set(full) == set(tiny_params)
+    assert raw_dirs(full)["nonan"].as_posix() == full["data"]["synthetic"]["nonan"]

@@ -42,7 +42,24 @@ windows:
   length: 120
 
 # Architectures (gaittools.models): one block per architecture.
-models: {}
+models:                        # build_model(arch, **models[arch]); parameter counts in the comments
+  lstm:                        # 54,147 parameters
+    hidden_size: 64
+    num_layers: 2
+    fc_hidden: [32]            # head: Linear(64,32)-ReLU-Linear(32,3), the LoRA targets
+    dropout: 0.1
+  tcn:                         # 37,571 parameters, receptive field 1 + 2*(5-1)*(1+2+4+7) = 113 samples
+    channels: 32
+    kernel_size: 5
+    dilations: [1, 2, 4, 7]
+    dropout: 0.1
+  transformer:                 # 18,179 parameters, 30 tokens of 4 samples
+    d_model: 32
+    n_heads: 4
+    n_layers: 2
+    d_ff: 64
+    patch: 4
+    dropout: 0.1
 
 # Pre-training on healthy gait (gaittools.pretrain).
 pretrain:

@@ -42,7 +42,24 @@ windows:
   length: 120
 
 # Architectures (gaittools.models): one block per architecture.
-models: {}
+models:                        # tiny sizes for the test suite
+  lstm:
+    hidden_size: 8
+    num_layers: 1
+    fc_hidden: [8]
+    dropout: 0.0
+  tcn:
+    channels: 8
+    kernel_size: 3
+    dilations: [1, 2, 4]
+    dropout: 0.0
+  transformer:
+    d_model: 8
+    n_heads: 2
+    n_layers: 1
+    d_ff: 16
+    patch: 8
+    dropout: 0.0
 
 # Pre-training on healthy gait (gaittools.pretrain).
 pretrain:

@@ -35,7 +35,17 @@ metrics:
   hs_tolerance_s: 0.08
 
 # Functional IMU alignment (gaittools.align).
-align: {}
+align:
+  nominal_flexion_axis:        # device axis pointing to the participant's right on a RIGHT-thigh device;
+    nonan: [0.0, 1.0, 0.0]     # a left-side device is turned by a half-turn about superior (sign flips)
+    exo: [0.0, 1.0, 0.0]
+  min_pitch_corr: 0.5          # |corr(w.p, dpitch/dt)| from which the pitch sign check is conclusive
+  on_sign_disagreement: error  # error | warn (keep the side rule) when a conclusive pitch check disagrees
+  reference:                   # GaitPrint has no static trial: quasi-static mid-stance samples stand in
+    split: train
+    pitch_max_deg: 5.0         # thigh near vertical
+    gyro_max_rad_s: 2.5        # slow stance crossing (~1 rad/s), not the swing crossing (4-6 rad/s)
+    min_samples: 50            # per participant
 
 # Causal windows and normalization (gaittools.windows).
 windows:

@@ -31,8 +31,14 @@ ingest:
     target_rate_hz: 100
 
 # Heel-strike detection from a predicted phase and event matching (gaittools.metrics).
+# Keys are the keyword arguments of gaittools.metrics.evaluate_predictions; the defaults are
+# justified in gaittools/metrics/_events.py.
 metrics:
-  hs_tolerance_s: 0.08
+  hs_slope_threshold_per_s: 20.0   # cycles/s: a reset drops >= 0.2 cycle per 10 ms sample (true resets ~100/s)
+  hs_min_amplitude: 0.5            # cycles: a drop > 0.5 is a forward wrap through tau = 0, less is a backward move
+  hs_refractory_s: 0.4             # s: > wrap jitter and the 80 ms tolerance, < shortest stride (~0.73 s)
+  hs_tolerance_s: 0.08             # s: one-to-one match window of the paper (80 ms)
+  timing_min_f1: 0.5               # participant timing error counts only when its F1 >= 0.5 (paper)
 
 # Functional IMU alignment (gaittools.align).
 align:

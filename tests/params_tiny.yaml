@@ -18,17 +18,36 @@ simulate:
   n_healthy: 25
 
 ingest:
-  nonan:
-    side: right
+  nonan:                        # gaittools.ingest.nonan (GaitPrint CSVs → data/interim/nonan.parquet)
+    side: right                 # instrumented thigh
+    source_rate_hz: 200         # declared rate of the CSVs; the time column must match it
     target_rate_hz: 100
-    lowpass_hz: 10.0
+    lowpass_hz: 10.0            # 4th-order Butterworth before decimation
     lowpass_order: 4
-    split:                      # participants of each pre-training split (GaitPrint ids)
-      train: [S001, S002, S003, S004, S005, S006, S007, S008, S009, S010, S011, S012, S013, S014, S015]
-      val: [S016, S017, S018, S019, S020]
-      test: [S021, S022, S023, S024, S025]
-  exo:
-    target_rate_hz: 100
+    filter: zero_phase          # zero_phase (sosfiltfilt, offline corpus, keeps timing vs HS labels) | causal (~40 ms delay)
+    time_tolerance: 0.1         # max deviation of one time step from 1/rate, fraction of a step (larger = gap / wrong rate)
+    max_nan_run: 5              # missing samples per run that are interpolated (200 Hz); a longer run is an error
+    turn_threshold_deg: 10.0    # heading change between consecutive strides (heel trajectory) above which a cycle turns
+    turn_neighbours: 1          # cycles on each side of a turning cycle excluded too
+    heel_horizontal_axes: [x, y]  # heel-trajectory axes spanning the floor
+    split:                      # participants of each pre-training split (GaitPrint ids); others are ignored
+      train: [S001, S002, S003, S004]
+      val: [S005]
+      test: [S006]
+  exo:                          # gaittools.ingest.exo (exoskeleton logs → data/interim/exo.parquet)
+    rate_hz: 100                # declared logger rate; t_ms must step by 10 ms
+    target_rate_hz: 100         # = rate_hz: logs are not resampled
+    time_tolerance: 0.1
+    max_nan_run: 3              # missing samples per run that are interpolated; a longer run is an error
+    trials_per_condition: 5     # T1..T5 named by each condition of the order (absent ones are missing trials)
+    fsr_on_counts: 800          # heel FSR hysteresis: loaded at >= on, unloaded at <= off (ADC counts)
+    fsr_off_counts: 600
+    refractory_s: 0.4           # minimum time between heel strikes
+    hs_timing: crossing         # crossing (interpolated on-threshold crossing) | sample (first loaded sample)
+    trim_first: 1               # steady state: always drop the first / last cycle of a trial,
+    trim_last: 1
+    trim_extra: 1               # ... and up to 1 more at each end whose duration deviates from the
+    trim_extra_deviation: 0.15  #     trial's median by more than 15 %
 
 # Heel-strike detection from a predicted phase and event matching (gaittools.metrics).
 # Keys are the keyword arguments of gaittools.metrics.evaluate_predictions; the defaults are

@@ -1,0 +1,199 @@
+"""Exoskeleton ingestion: participants table + per-participant logs → the 100 Hz interim table.
+
+Per participant (row of ``participants.csv``, :func:`gaittools.io.read_exo_participant`):
+
+- the static trial is kept as trial ``static``, trial_index 0, condition ``static``, no cycles;
+- walking trials get trial_index 1.. in recorded order (condition order, then T1..T5); a trial
+  named by the order but absent is a missing trial (warning; listed in the report);
+- units are converted by the reader (g → m/s², deg/s → rad/s, deg → rad, t_ms → time_s); the
+  logger already runs at 100 Hz, so signals are neither filtered nor resampled (they are what the
+  exoskeleton's estimator sees online);
+- heel strikes from the FSR: hysteresis (``fsr_on_counts`` / ``fsr_off_counts``) and a refractory
+  period (``refractory_s``); the HS time is the interpolated crossing of the on threshold
+  (``hs_timing: crossing``) or the first loaded sample (``sample``). A walking trial whose FSR
+  never reaches the on threshold is an error;
+- steady-state trim as the paper ("the first one to two and the last one to two cycles"):
+  always ``trim_first`` / ``trim_last`` cycles, plus up to ``trim_extra`` more at each end while
+  the next cycle's duration deviates more than ``trim_extra_deviation`` from the trial's median.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from gaittools.conventions import CONDITIONS, EXO_RATE_HZ, STATIC_TRIAL, STROKE_SPLIT
+from gaittools.ingest._config import constructor_kwargs
+from gaittools.ingest._events import HS_TIMINGS, heel_strikes_from_fsr, steady_cycles
+from gaittools.ingest._schema import TrialLabels, concat_trials, summarize, trial_columns
+from gaittools.io.errors import DataFormatError
+from gaittools.io.exo import PARTICIPANTS_FILE, ExoTrial, read_exo_participant, read_exo_participants
+
+log = logging.getLogger(__name__)
+
+
+class ExoIngestion:
+    """Ingest an exoskeleton-log folder (all parameters: ``ingest.exo`` in params.yaml).
+
+    Parameters (keyword only)
+    -------------------------
+    rate_hz, target_rate_hz:
+        Declared logger rate and output rate (both 100 Hz; no resampling is done).
+    time_tolerance:
+        Allowed deviation of a ``t_ms`` step from 1/rate_hz (fraction of a step).
+    max_nan_run:
+        Longest run of missing samples that is linearly interpolated; longer is an error.
+    trials_per_condition:
+        Trials T1..T<n> the condition order names per condition (5).
+    fsr_on_counts, fsr_off_counts:
+        Hysteresis thresholds (ADC counts): loaded at ``>= on``, unloaded at ``<= off``.
+    refractory_s:
+        Minimum time between two heel strikes (s).
+    hs_timing:
+        ``crossing`` (interpolated on-threshold crossing) or ``sample`` (first loaded sample).
+    trim_first, trim_last, trim_extra, trim_extra_deviation:
+        Steady-state trim (see :func:`gaittools.ingest._events.steady_cycles`).
+
+    Results: ``frame_`` (the interim table), ``report_`` (counts for metrics/ingest_exo.json).
+    """
+
+    def __init__(
+        self,
+        *,
+        rate_hz: float = EXO_RATE_HZ,
+        target_rate_hz: float = EXO_RATE_HZ,
+        time_tolerance: float = 0.1,
+        max_nan_run: int = 3,
+        trials_per_condition: int = 5,
+        fsr_on_counts: float = 800.0,
+        fsr_off_counts: float = 600.0,
+        refractory_s: float = 0.4,
+        hs_timing: str = "crossing",
+        trim_first: int = 1,
+        trim_last: int = 1,
+        trim_extra: int = 1,
+        trim_extra_deviation: float = 0.15,
+    ) -> None:
+        self.rate_hz = rate_hz
+        self.target_rate_hz = target_rate_hz
+        self.time_tolerance = time_tolerance
+        self.max_nan_run = max_nan_run
+        self.trials_per_condition = trials_per_condition
+        self.fsr_on_counts = fsr_on_counts
+        self.fsr_off_counts = fsr_off_counts
+        self.refractory_s = refractory_s
+        self.hs_timing = hs_timing
+        self.trim_first = trim_first
+        self.trim_last = trim_last
+        self.trim_extra = trim_extra
+        self.trim_extra_deviation = trim_extra_deviation
+
+    def _check_params(self) -> None:
+        if self.target_rate_hz != self.rate_hz:
+            raise ValueError(
+                f"ingest.exo.target_rate_hz ({self.target_rate_hz}) must equal ingest.exo.rate_hz "
+                f"({self.rate_hz}): exoskeleton logs are not resampled"
+            )
+        if not self.fsr_off_counts < self.fsr_on_counts:
+            raise ValueError("ingest.exo.fsr_off_counts must be below ingest.exo.fsr_on_counts")
+        if self.hs_timing not in HS_TIMINGS:
+            raise ValueError(f"ingest.exo.hs_timing must be one of {HS_TIMINGS}, got {self.hs_timing!r}")
+        for key in ("trim_first", "trim_last", "trim_extra", "trials_per_condition"):
+            value = getattr(self, key)
+            if int(value) != value or value < 0:
+                raise ValueError(f"ingest.exo.{key} must be a non-negative integer, got {value!r}")
+
+    def ingest(self, raw_dir: str | Path) -> ExoIngestion:
+        """Read ``raw_dir/participants.csv`` and every participant folder; sets ``frame_``, ``report_``."""
+        raw_dir = Path(raw_dir)
+        self._check_params()
+        table = read_exo_participants(raw_dir / PARTICIPANTS_FILE)
+        listed = set(table["participant"])
+        extra = sorted(d.name for d in raw_dir.iterdir() if d.is_dir() and d.name not in listed)
+        for name in extra:
+            log.warning("%s: folder %s is not in %s; ignored", raw_dir, name, PARTICIPANTS_FILE)
+        parts = []
+        missing: list[str] = []
+        no_pitch: list[str] = []
+        static_trials = 0
+        for _, row in table.iterrows():
+            pid = row["participant"]
+            person = read_exo_participant(
+                raw_dir / pid, row, trials_per_condition=int(self.trials_per_condition),
+                rate_hz=self.rate_hz, time_tolerance=self.time_tolerance, max_nan_run=self.max_nan_run,
+            )
+            missing.extend(f"{pid}/{name}" for name in person.missing)
+            labels = TrialLabels(participant=pid, trial=STATIC_TRIAL, trial_index=0,
+                                 condition=STATIC_TRIAL, split=STROKE_SPLIT, side=person.side)
+            parts.append((labels, self._static_columns(person.static, labels)))
+            static_trials += 1
+            for walk in person.trials:
+                labels = TrialLabels(participant=pid, trial=walk.trial, trial_index=walk.index,
+                                     condition=walk.condition, split=STROKE_SPLIT, side=person.side)
+                parts.append((labels, self._walking_columns(walk.data, labels)))
+                if not walk.data.has_pitch:
+                    no_pitch.append(f"{pid}/{walk.trial}")
+        frame = concat_trials(parts)
+        counts = summarize(frame)
+        walking = frame["trial_index"] > 0
+        self.frame_ = frame
+        self.report_ = {
+            **counts,
+            "walking_trials": int(frame.loc[walking, ["participant", "trial"]].drop_duplicates().shape[0]),
+            "static_trials": static_trials,
+            "trimmed_cycles": counts["cycles"] - counts["retained_cycles"],
+            "retained_cycles_by_participant": {
+                str(p): int(n) for p, n in frame.loc[frame["retained"]]
+                .drop_duplicates(["participant", "trial", "cycle"]).groupby("participant").size().items()
+            },
+            "retained_cycles_by_condition": {
+                c: int(frame.loc[frame["retained"] & (frame["condition"] == c)]
+                       .drop_duplicates(["participant", "trial", "cycle"]).shape[0]) for c in CONDITIONS
+            },
+            "missing_trials": missing,
+            "ignored_folders": extra,
+            "trials_without_pitch": no_pitch,
+        }
+        return self
+
+    def _static_columns(self, trial: ExoTrial, labels: TrialLabels) -> dict[str, np.ndarray]:
+        return trial_columns(
+            labels=labels, time_s=trial.time_s, channels=_channels(trial), fsr=trial.fsr,
+            hs_times_s=np.zeros(0), straight_cycles=None, steady_cycles=np.zeros(0, dtype=bool),
+        )
+
+    def _walking_columns(self, trial: ExoTrial, labels: TrialLabels) -> dict[str, np.ndarray]:
+        peak = float(trial.fsr.max())
+        if peak < self.fsr_on_counts:
+            raise DataFormatError(
+                trial.path,
+                f"heel FSR never reaches the on threshold ingest.exo.fsr_on_counts = {self.fsr_on_counts:g} "
+                f"counts (its maximum is {peak:g} counts): no heel strike can be found; check the FSR "
+                f"or the thresholds",
+            )
+        _, hs_times = heel_strikes_from_fsr(
+            fsr=trial.fsr, time_s=trial.time_s, on_counts=self.fsr_on_counts,
+            off_counts=self.fsr_off_counts, refractory_s=self.refractory_s, timing=self.hs_timing,
+        )
+        if hs_times.size < 2:
+            log.warning("%s: %d heel strike(s) from the FSR: no complete cycle", trial.path, hs_times.size)
+        steady = steady_cycles(
+            durations_s=np.diff(hs_times), trim_first=int(self.trim_first), trim_last=int(self.trim_last),
+            trim_extra=int(self.trim_extra), extra_deviation=self.trim_extra_deviation,
+        )
+        return trial_columns(
+            labels=labels, time_s=trial.time_s, channels=_channels(trial), fsr=trial.fsr,
+            hs_times_s=hs_times, straight_cycles=None, steady_cycles=steady,
+        )
+
+
+def _channels(trial: ExoTrial) -> np.ndarray:
+    return np.column_stack([trial.acc, trial.gyr, trial.pitch[:, None]])
+
+
+def ingest_exo(raw_dir: Path, cfg: dict) -> pd.DataFrame:
+    """The exoskeleton interim table of ``raw_dir`` with ``cfg = params["ingest"]["exo"]``."""
+    return ExoIngestion(**constructor_kwargs(cfg, ExoIngestion, "ingest.exo")).ingest(raw_dir).frame_

@@ -102,3 +102,37 @@ pretrain:
     - lstm
     - tcn
     - transformer
+
+# Stage 1 calibration on the first walking trial (gaittools.stage1).
+stage1:
+  method: lwf                  # lwf (L_task + lambda L_distill, frozen pre-trained teacher) | ft (L_task)
+  lr: 1.0e-4                   # Adam, fixed
+  lwf_lambda: 0.1
+  epochs: [30]                 # epoch counts kept from ONE run (nested); personalize uses the largest
+  batch_size: 64               # windows per step (all windows of the trial, stride 1, seeded order)
+  dropout: true                # student in train() mode; teacher and L_ref in eval() mode
+  grid:                        # the paper's LOSO candidates (one training per (lr, lambda), epochs nested)
+    lr: [5.0e-5, 1.0e-4, 2.0e-4]
+    lwf_lambda: [0.1, 0.2, 0.4, 0.8]
+    epochs: [5, 10, 20, 30, 40, 50, 75]
+
+# Stage 2 prequential replay with LoRA (gaittools.stage2).
+stage2:
+  policy: conditional          # conditional (L_t >= gamma L_ref) | every_cycle | every_2_cycles
+  gamma: 1.0
+  lr: 1.0e-4                   # Adam over the LoRA parameters, persistent over the replay
+  r: 16
+  alpha: 32
+  batch_size: 64               # windows per step of the one-epoch update (current + previous cycle)
+  grid:                        # the paper's LOSO candidates
+    lr: [5.0e-5, 1.0e-4, 2.0e-4]
+    lora: [[4, 8], [8, 16], [16, 32]]   # (r, alpha)
+    gamma: [1, 2, 3, 4]
+
+# One new participant from raw logs (gaittools.personalize, `gaittools personalize`).
+personalize:
+  reference_alignment: data/processed/alignment.json   # reference basis B_ref; absent file: canonical frame
+  num_threads: 1
+  pitch:                       # gaittools.pitch.trustworthy_pitch, in the aligned frame
+    min_correlation: 0.8       # corr(dpitch/dt, gyr_y) on the calibration trial below which the logged pitch is replaced
+    time_constant_s: 1.0       # complementary-filter crossover

@@ -102,3 +102,37 @@ pretrain:
     - lstm
     - tcn
     - transformer
+
+# Stage 1 calibration on the first walking trial (gaittools.stage1).
+stage1:
+  method: lwf
+  lr: 1.0e-3
+  lwf_lambda: 0.1
+  epochs: [1, 2]
+  batch_size: 64
+  dropout: true
+  grid:
+    lr: [1.0e-3]
+    lwf_lambda: [0.1]
+    epochs: [1, 2]
+
+# Stage 2 prequential replay with LoRA (gaittools.stage2).
+stage2:
+  policy: conditional
+  gamma: 1.0
+  lr: 1.0e-3
+  r: 4
+  alpha: 8
+  batch_size: 64
+  grid:
+    lr: [1.0e-3]
+    lora: [[4, 8]]
+    gamma: [1]
+
+# One new participant from raw logs (gaittools.personalize).
+personalize:
+  reference_alignment: data/processed/alignment.json
+  num_threads: 1
+  pitch:
+    min_correlation: 0.8
+    time_constant_s: 1.0

@@ -1,0 +1,528 @@
+"""Personalize one participant: alignment, trustworthy pitch, Stage 1, Stage 2 replay, report.
+
+What a lab runs the day a new participant walks in::
+
+    gaittools personalize --checkpoint data/models/pretrained/tcn.pt \\
+        --participant-dir data/synthetic/exo/S01 [--participants data/synthetic/exo/participants.csv] \\
+        --out runs/S01 [--params params.yaml] [--reference data/processed/alignment.json]
+
+(or ``python -m gaittools.personalize …``). Steps:
+
+1. read the participant's raw exoskeleton logs with the ingestion code (``ingest.exo`` params; a
+   thin adapter gives :func:`gaittools.ingest.ingest_exo` a folder with only this participant);
+2. the functional alignment R from the static trial and the FIRST walking trial only
+   (:func:`gaittools.align.participant_rotations`) against the reference basis of the
+   pre-training data (``--reference`` / ``personalize.reference_alignment``: an alignment.json of
+   the ``align`` stage; when there is none, the canonical frame, i.e. B_ref = I, see
+   :func:`load_reference_basis`);
+3. the trustworthy pitch in the aligned frame (:func:`prepare_participant`): the logged pitch when
+   every walking trial has one and it passes the consistency check on the calibration trial,
+   otherwise the causal complementary-filter pitch for every trial (the report says which, why);
+4. Stage 1 (:mod:`gaittools.stage1`) on the first walking trial, Stage 2 replay
+   (:mod:`gaittools.stage2`) over the rest, the aligned zero-shot baseline on the same samples;
+5. writes into ``--out``: ``alignment.json``, ``stage1.pt`` (a full checkpoint),
+   ``stage2_adapters.pt`` (adapter-only state), the replay logs (``samples.parquet``,
+   ``cycles.parquet``, ``run.json``) and ``report.md`` / ``report.json``.
+
+The same steps on an interim table are :class:`Personalizer` (what the study's stages call).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+from torch import nn
+
+from gaittools._atomic import write_json, write_text
+from gaittools.align import participant_rotations, rotate_channels
+from gaittools.conventions import ACC_CHANNELS, GYR_CHANNELS, PITCH_CHANNEL, SAGITTAL_GYR_CHANNEL, STATIC_TRIAL
+from gaittools.models.checkpoint import load_checkpoint, save_checkpoint
+from gaittools.pitch import DEFAULT_MIN_CORRELATION, DEFAULT_TIME_CONSTANT_S, trustworthy_pitch
+from gaittools.stage1 import Stage1Calibration, calibration_dataset, first_walking_trial, stage1_from_params
+from gaittools.stage2 import (
+    STAGES,
+    Stage2Replay,
+    evaluation_dataset,
+    predict_dataset,
+    replay_samples,
+    save_adapters,
+    stage2_from_params,
+    write_replay_logs,
+)
+
+ALIGNMENT_FILE = "alignment.json"
+STAGE1_FILE = "stage1.pt"
+ADAPTERS_FILE = "stage2_adapters.pt"
+REPORT_JSON = "report.json"
+REPORT_MD = "report.md"
+PITCH_KEYS: tuple[str, ...] = ("min_correlation", "time_constant_s")
+
+
+class PersonalizeError(ValueError):
+    """The inputs of a personalization run are unusable (the message names the file or key)."""
+
+
+# --- preparation -------------------------------------------------------------------------------
+
+
+def prepare_participant(frame: pd.DataFrame, *, rotation: Any, min_correlation: float = DEFAULT_MIN_CORRELATION,
+                        time_constant_s: float = DEFAULT_TIME_CONSTANT_S, name: str = "table"
+                        ) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Align one participant's interim table and give it a trustworthy pitch.
+
+    ``rotation`` (3x3) is applied to acc and gyr (``a_aligned = R a``). Then, in the aligned frame:
+    the logged pitch is kept when every walking trial has a finite pitch and the calibration
+    (first walking) trial's pitch passes :func:`gaittools.pitch.pitch_consistency` against
+    ``gyr_y`` (r >= ``min_correlation``); otherwise every trial's pitch is the causal
+    complementary-filter pitch of that trial (``time_constant_s``), one source per participant.
+    Returns (the new table, the pitch report with ``source``, ``reason``, ``correlation``).
+    """
+    missing = [c for c in (*ACC_CHANNELS, *GYR_CHANNELS, PITCH_CHANNEL, "trial", "trial_index")
+               if c not in frame.columns]
+    if missing:
+        raise PersonalizeError(f"{name}: missing columns {missing} (docs/formats.md section 4)")
+    out = rotate_channels(frame, np.asarray(rotation, dtype=np.float64))
+    calib, _ = first_walking_trial(out, name=name)
+    trials = list(pd.unique(out["trial"]))
+    walking = [t for t in trials if t != STATIC_TRIAL]
+    pitch = out[PITCH_CHANNEL].to_numpy(dtype=np.float64)
+    trial_col = out["trial"].to_numpy()
+    lacking = [str(t) for t in walking if not np.all(np.isfinite(pitch[trial_col == t]))]
+    sel_c = trial_col == calib
+    ref = (pitch[sel_c], out.loc[sel_c, SAGITTAL_GYR_CHANNEL].to_numpy(dtype=np.float64))
+    new_pitch = pitch.copy()
+    report: dict[str, Any] | None = None
+    for t in trials:
+        sel = trial_col == t
+        acc = out.loc[sel, list(ACC_CHANNELS)].to_numpy(dtype=np.float64)
+        gyr = out.loc[sel, list(GYR_CHANNELS)].to_numpy(dtype=np.float64)
+        logged = None if lacking else pitch[sel]
+        p, rep = trustworthy_pitch(acc, gyr, logged, time_constant_s=float(time_constant_s),
+                                   min_correlation=float(min_correlation), reference=None if lacking else ref)
+        new_pitch[sel] = p
+        if report is None or t == calib:
+            report = rep
+    assert report is not None
+    if lacking:
+        report = {"source": "complementary",
+                  "reason": f"no (finite) pitch in the log of trial(s) {lacking}",
+                  "correlation": None}
+    report = {**report, "checked_on": calib if not lacking else None,
+              "min_correlation": float(min_correlation), "time_constant_s": float(time_constant_s)}
+    out[PITCH_CHANNEL] = new_pitch.astype(frame[PITCH_CHANNEL].dtype, copy=False)
+    return out, report
+
+
+def load_reference_basis(path: str | Path | None) -> tuple[np.ndarray, str]:
+    """The reference basis B_ref (3x3, columns e_x e_y e_z) and a description of its source.
+
+    ``path``: an alignment.json of the ``align`` stage (``{"reference": {"basis": …}}``) or a JSON
+    with a top-level ``basis``. ``None`` gives the canonical frame (identity): the functional basis
+    of a right-thigh sensor in the canonical frame of gaittools.conventions, which the GaitPrint
+    reference matches up to its small mounting error (gaittools.align).
+    """
+    if path is None:
+        return np.eye(3), "canonical frame (identity; no reference alignment file given)"
+    p = Path(path)
+    if not p.is_file():
+        raise PersonalizeError(f"{p}: reference alignment file not found")
+    try:
+        doc = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise PersonalizeError(f"{p}: not valid JSON ({exc})") from None
+    basis = None
+    if isinstance(doc, dict):
+        if isinstance(doc.get("reference"), dict) and "basis" in doc["reference"]:
+            basis = doc["reference"]["basis"]
+        elif "basis" in doc:
+            basis = doc["basis"]
+    if basis is None:
+        keys = sorted(doc) if isinstance(doc, dict) else type(doc).__name__
+        raise PersonalizeError(f"{p}: no reference basis (expected 'reference.basis' or 'basis'); found {keys}")
+    b = np.asarray(basis, dtype=np.float64)
+    if b.shape != (3, 3) or not np.allclose(b @ b.T, np.eye(3), atol=1e-6) or np.linalg.det(b) < 0:
+        raise PersonalizeError(f"{p}: the reference basis must be a 3x3 rotation matrix, got {basis!r}")
+    return b, f"{p} (reference.basis)"
+
+
+# --- the algorithm -----------------------------------------------------------------------------
+
+
+def _stage1_epochs(cal: Stage1Calibration) -> int:
+    return int(cal.epochs_[-1])
+
+
+def _percentile(x: np.ndarray, q: float) -> float | None:
+    return float(np.percentile(x, q)) if x.size else None
+
+
+def _mean(x: np.ndarray) -> float | None:
+    return float(np.mean(x)) if x.size else None
+
+
+class Personalizer:
+    """Stage 1 + Stage 2 for one participant's interim table (docs/formats.md section 4).
+
+    Parameters (stored; used by :meth:`fit`)
+    ----------
+    stage1, stage2 : the ``stage1:`` / ``stage2:`` sections of params.yaml (Stage 1 trains to the
+        largest of ``stage1.epochs`` and continues with that snapshot).
+    pitch : ``personalize.pitch`` (keys ``min_correlation``, ``time_constant_s``).
+    seed : the study seed (Stage 1 minibatches and dropout, LoRA init, Stage 2 minibatches).
+    window : samples per causal window.
+    metrics : the ``metrics:`` section (keywords of gaittools.metrics.evaluate_predictions).
+
+    Results: ``frame_`` (aligned, trustworthy pitch), ``pitch_`` (report), ``rotation_`` (3x3),
+    ``stage1_`` (:class:`~gaittools.stage1.Stage1Calibration`), ``stage1_model_``, ``l_ref_``,
+    ``stage2_`` (:class:`~gaittools.stage2.Stage2Replay`), ``samples_`` (per-sample log, all stages),
+    ``cycles_`` (per-cycle log), ``summary_`` (per stage: RMSE %GC, R², F1 of the participant),
+    ``run_`` (the run JSON), ``timings_`` (s).
+    """
+
+    def __init__(self, *, stage1: Mapping[str, Any] | None = None, stage2: Mapping[str, Any] | None = None,
+                 pitch: Mapping[str, Any] | None = None, seed: int = 0, window: int = 120,
+                 metrics: Mapping[str, Any] | None = None) -> None:
+        self.stage1 = stage1
+        self.stage2 = stage2
+        self.pitch = pitch
+        self.seed = seed
+        self.window = window
+        self.metrics = metrics
+
+    def fit(self, frame: pd.DataFrame, pretrained: nn.Module, *, rotation: Any,
+            name: str = "table") -> Personalizer:
+        """Run everything on one participant's interim table (all its trials, static included or not)
+        with its rotation R; ``pretrained`` is not modified."""
+        pitch_cfg = dict(self.pitch or {})
+        unknown = sorted(set(pitch_cfg) - set(PITCH_KEYS))
+        if unknown:
+            raise PersonalizeError(f"personalize.pitch: unknown key(s) {unknown}; valid: {list(PITCH_KEYS)}")
+        pids = pd.unique(frame["participant"]) if "participant" in frame.columns else []
+        if len(pids) != 1:
+            raise PersonalizeError(f"{name}: expected one participant, got {sorted(map(str, pids))}")
+        self.participant_ = str(pids[0])
+        t_all = time.perf_counter()
+        self.rotation_ = np.asarray(rotation, dtype=np.float64)
+        self.frame_, self.pitch_ = prepare_participant(frame, rotation=self.rotation_, name=name, **pitch_cfg)
+        calib = calibration_dataset(self.frame_, window=int(self.window), name=name)
+        self.stage1_ = stage1_from_params(dict(self.stage1 or {}), seed=int(self.seed)).fit(pretrained, calib)
+        ep = _stage1_epochs(self.stage1_)
+        self.stage1_model_ = self.stage1_.model_at(ep)
+        self.l_ref_ = float(self.stage1_.l_ref_[ep])
+        ev = evaluation_dataset(self.frame_, window=int(self.window), name=name)
+        t0 = time.perf_counter()
+        baseline = predict_dataset(pretrained, ev)
+        t_base = time.perf_counter() - t0
+        self.stage2_ = stage2_from_params(dict(self.stage2 or {}), seed=int(self.seed)).run(
+            self.stage1_model_, ev, l_ref=self.l_ref_)
+        s2 = self.stage2_
+        preds = {"baseline": baseline, "stage1": s2.stage1_predictions_, "stage2": s2.predictions_}
+        self.samples_ = replay_samples(ev, preds, replay_index=s2.replay_index_)
+        cycles = s2.cycles_.copy()
+        from gaittools.stage2 import _cycle_rmse_pct  # same per-cycle RMSE as the replay's columns
+
+        cycles["rmse_pct_baseline"] = _cycle_rmse_pct(
+            pred=baseline, target=ev.targets[torch.from_numpy(ev.ends)].numpy(),
+            codes=s2.replay_index_, n_cycles=len(cycles))
+        self.cycles_ = cycles
+        self.summary_ = self._summary()
+        self.timings_ = {"stage1_train_s": self.stage1_.train_time_s_, "baseline_predict_s": t_base,
+                         "stage2_prefix_s": s2.prefix_time_s_, "stage2_replay_s": s2.replay_time_s_,
+                         "update_ms_mean": _mean(s2.update_times_ms_),
+                         "update_ms_p99": _percentile(s2.update_times_ms_, 99),
+                         "update_ms_max": float(s2.update_times_ms_.max()) if s2.update_times_ms_.size else None,
+                         "total_s": time.perf_counter() - t_all}
+        self.run_ = self._run_doc(calib_trial=first_walking_trial(self.frame_, name=name)[0], name=name)
+        return self
+
+    def _summary(self) -> dict[str, Any]:
+        from gaittools.metrics import evaluate_predictions
+
+        out: dict[str, Any] = {}
+        for stage in STAGES:
+            sub = self.samples_[self.samples_["stage"] == stage]
+            cyc, part, summ = evaluate_predictions(sub, **dict(self.metrics or {}))
+            row = part.iloc[0]
+            out[stage] = {"rmse_pct": float(row["rmse_pct"]), "r2": float(row["r2"]), "f1": float(row["f1"]),
+                          "hs_timing_error_ms": None if not np.isfinite(row["hs_timing_error_ms"])
+                          else float(row["hs_timing_error_ms"]),
+                          "n_cycles": int(row["n_cycles"])}
+        return out
+
+    def _run_doc(self, *, calib_trial: str, name: str) -> dict[str, Any]:
+        s1, s2 = self.stage1_, self.stage2_
+        ev_trials = list(pd.unique(self.samples_["trial"]))
+        return {
+            "participant": self.participant_,
+            "source": name,
+            "arch": getattr(self.stage1_model_, "arch", type(self.stage1_model_).__name__),
+            "seed": int(self.seed),
+            "config": {"stage1": s1.config(), "stage2": s2.config(),
+                       "pitch": {k: self.pitch_[k] for k in ("min_correlation", "time_constant_s")}},
+            "calibration_trial": calib_trial,
+            "evaluated_trials": [str(t) for t in ev_trials],
+            "stage1": {"epochs": _stage1_epochs(s1), "n_windows": s1.n_windows_, "n_cycles": s1.n_cycles_,
+                       "l_ref_by_epochs": {str(k): v for k, v in s1.l_ref_.items()},
+                       "train_time_s": s1.train_time_s_},
+            "l_ref": self.l_ref_,
+            "n_cycles": int(len(self.cycles_)),
+            "n_samples": int((self.samples_["stage"] == "stage2").sum()),
+            "update_count": s2.update_count_,
+            "trainable_share": s2.trainable_share_,
+            "lora_targets": list(s2.lora_targets_),
+            "R": self.rotation_.tolist(),
+            "pitch_source": self.pitch_["source"],
+            "pitch": self.pitch_,
+            "rmse_pct": {k: v["rmse_pct"] for k, v in self.summary_.items()},
+            "summary": self.summary_,
+            "timings": self.timings_,
+        }
+
+    # --- outputs ---------------------------------------------------------------------------
+    def write(self, out_dir: str | Path, *, alignment: Mapping[str, Any] | None = None,
+              meta: Mapping[str, Any] | None = None) -> dict[str, Path]:
+        """Write the Stage 1 checkpoint, the adapters, the replay logs, ``alignment.json`` (when
+        ``alignment`` is given) and ``report.md`` / ``report.json`` under ``out_dir``."""
+        out = Path(out_dir)
+        extra = dict(meta or {})
+        paths = write_replay_logs(out, samples=self.samples_, cycles=self.cycles_, run={**self.run_, **extra})
+        m = self.stage1_model_
+        save_checkpoint(out / STAGE1_FILE, m, arch=m.arch, config=m.config,
+                        meta={"stage": "stage1", "participant": self.participant_, "config": self.stage1_.config(),
+                              "epochs": _stage1_epochs(self.stage1_), "l_ref": self.l_ref_,
+                              "R": self.rotation_.tolist(), "pitch_source": self.pitch_["source"],
+                              "history": self.stage1_.history_.to_dict(orient="records"), **extra})
+        paths["stage1"] = out / STAGE1_FILE
+        save_adapters(out / ADAPTERS_FILE, self.stage2_, meta={"participant": self.participant_,
+                                                               "base": STAGE1_FILE, **extra})
+        paths["adapters"] = out / ADAPTERS_FILE
+        if alignment is not None:
+            write_json(out / ALIGNMENT_FILE, dict(alignment))
+            paths["alignment"] = out / ALIGNMENT_FILE
+        report = {**self.run_, **extra}
+        write_json(out / REPORT_JSON, report)
+        write_text(out / REPORT_MD, report_markdown(report))
+        paths["report_json"] = out / REPORT_JSON
+        paths["report_md"] = out / REPORT_MD
+        return paths
+
+
+def report_markdown(run: Mapping[str, Any]) -> str:
+    """The short human report of one personalization run."""
+    s = run["summary"]
+    t = run["timings"]
+
+    def f(x: Any, fmt: str = ".2f") -> str:
+        return "–" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, fmt)
+
+    lines = [
+        f"# Personalization of {run['participant']} ({run['arch']})",
+        "",
+        f"Calibration trial (Stage 1, alignment): {run['calibration_trial']}; evaluated trials: "
+        f"{', '.join(run['evaluated_trials'])} ({run['n_cycles']} cycles, {run['n_samples']} samples, "
+        f"identical for every row below).",
+        "",
+        "| model | RMSE (%GC) | R² | F1 | HS timing error (ms) |",
+        "|---|---|---|---|---|",
+    ]
+    names = {"baseline": "pre-trained, aligned (zero-shot)", "stage1": "Stage 1", "stage2": "Stage 1+2"}
+    for stage in STAGES:
+        v = s[stage]
+        lines.append(f"| {names[stage]} | {f(v['rmse_pct'])} | {f(v['r2'], '.3f')} | {f(v['f1'], '.3f')} | "
+                     f"{f(v['hs_timing_error_ms'], '.1f')} |")
+    c1, c2 = run["config"]["stage1"], run["config"]["stage2"]
+    lines += [
+        "",
+        f"- Stage 1: {c1['method']}, lr {c1['lr']:g}"
+        + (f", λ {c1['lwf_lambda']:g}" if c1.get("lwf_lambda") is not None else "")
+        + f", {run['stage1']['epochs']} epochs on {run['stage1']['n_cycles']} cycles "
+          f"({run['stage1']['n_windows']} windows) in {f(t['stage1_train_s'])} s; L_ref = {run['l_ref']:.4g}.",
+        f"- Stage 2: {c2['policy']} (γ {c2['gamma']:g}), LoRA r {c2['r']} α {c2['alpha']:g}, lr {c2['lr']:g}; "
+        f"{run['update_count']} updates over {run['n_cycles']} cycles; trainable share "
+        f"{100 * run['trainable_share']:.2f} %.",
+        f"- Timings: replay {f(t['stage2_replay_s'])} s (+ frozen-prefix cache {f(t['stage2_prefix_s'])} s); "
+        f"one update {f(t['update_ms_mean'], '.1f')} ms mean, {f(t['update_ms_p99'], '.1f')} ms p99.",
+        f"- Pitch: {run['pitch']['source']} ({run['pitch']['reason']}).",
+    ]
+    if "rotation_angle_deg" in run:
+        lines.append(f"- Alignment: R turns the device frame by {run['rotation_angle_deg']:.1f} deg "
+                     f"(reference: {run.get('reference', '?')}).")
+    return "\n".join(lines) + "\n"
+
+
+# --- one participant from raw logs ---------------------------------------------------------------
+
+
+def ingest_participant(participant_dir: str | Path, *, participants: str | Path | None = None,
+                       ingest_cfg: Mapping[str, Any]) -> pd.DataFrame:
+    """The interim table (docs/formats.md section 4) of ONE participant's raw exoskeleton logs.
+
+    A thin adapter over :func:`gaittools.ingest.ingest_exo`, which ingests a whole folder: it
+    builds a temporary folder holding only this participant's row of ``participants`` (default:
+    ``participants.csv`` beside the participant folder) and a link to its folder. Reader errors
+    name the original files.
+    """
+    from gaittools.ingest import ingest_exo
+    from gaittools.io import DataFormatError
+    from gaittools.io.exo import PARTICIPANTS_FILE
+
+    pdir = Path(participant_dir)
+    if not pdir.is_dir():
+        raise PersonalizeError(f"{pdir}: participant folder not found")
+    table_path = Path(participants) if participants is not None else pdir.parent / PARTICIPANTS_FILE
+    if not table_path.is_file():
+        raise PersonalizeError(f"{table_path}: participants table not found (pass --participants; "
+                               f"docs/formats.md section 2)")
+    table = pd.read_csv(table_path, dtype=str, keep_default_na=False, skipinitialspace=True)
+    table.columns = [c.strip() for c in table.columns]
+    if "participant" not in table.columns:
+        raise PersonalizeError(f"{table_path}: no 'participant' column; found {list(table.columns)}")
+    pid = pdir.name
+    rows = table[table["participant"].str.strip() == pid]
+    if rows.empty:
+        raise PersonalizeError(f"{table_path}: participant {pid} (the name of folder {pdir}) is not in the "
+                               f"table; it lists {sorted(table['participant'])}")
+    tmp = Path(tempfile.mkdtemp(prefix="gaittools-personalize-"))
+    log_filter = _PathFilter({str(tmp / pid): str(pdir), str(tmp / PARTICIPANTS_FILE): str(table_path)})
+    loggers = [logging.getLogger(name) for name in ("gaittools.io.exo", "gaittools.ingest.exo")]
+    for lg in loggers:
+        lg.addFilter(log_filter)
+    try:
+        rows.to_csv(tmp / PARTICIPANTS_FILE, index=False)
+        (tmp / pid).symlink_to(pdir.resolve(), target_is_directory=True)
+        try:
+            frame = ingest_exo(tmp, dict(ingest_cfg))
+        except DataFormatError as exc:
+            raise DataFormatError(_original_path(exc.path, tmp=tmp, table=table_path, pdir=pdir),
+                                  exc.problem) from None
+    finally:
+        for lg in loggers:
+            lg.removeFilter(log_filter)
+        shutil.rmtree(tmp, ignore_errors=True)
+    return frame
+
+
+class _PathFilter(logging.Filter):
+    """Rewrites the temporary paths of :func:`ingest_participant` in log records to the real ones."""
+
+    def __init__(self, mapping: Mapping[str, str]) -> None:
+        super().__init__()
+        self.mapping = dict(mapping)
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = record.getMessage()
+        for a, b in self.mapping.items():
+            msg = msg.replace(a, b)
+        record.msg, record.args = msg, ()
+        return True
+
+
+def _original_path(path: Path, *, tmp: Path, table: Path, pdir: Path) -> Path:
+    try:
+        rel = Path(path).relative_to(tmp)
+    except ValueError:
+        return Path(path)
+    if rel.parts and rel.parts[0] == table.name and len(rel.parts) == 1:
+        return table
+    return pdir.joinpath(*rel.parts[1:]) if rel.parts else pdir
+
+
+def personalize(*, checkpoint: str | Path, participant_dir: str | Path, out: str | Path,
+                params: Mapping[str, Any], participants: str | Path | None = None,
+                reference: str | Path | None = None) -> Personalizer:
+    """Everything for one new participant from raw logs to the run folder ``out`` (see the module
+    docstring). ``params`` is the whole params dict (sections ingest.exo, align, windows, metrics,
+    stage1, stage2, personalize, seed)."""
+    for key in ("ingest", "align", "stage1", "stage2"):
+        if key not in params:
+            raise PersonalizeError(f"params: missing section {key!r}")
+    pers = dict(params.get("personalize", {}) or {})
+    torch.set_num_threads(int(pers.get("num_threads", 1)))
+    model, meta = load_checkpoint(checkpoint)
+    if reference is None and pers.get("reference_alignment") and Path(pers["reference_alignment"]).is_file():
+        reference = pers["reference_alignment"]
+    basis_ref, ref_source = load_reference_basis(reference)
+    frame = ingest_participant(participant_dir, participants=participants, ingest_cfg=params["ingest"]["exo"])
+    pid = str(frame["participant"].iloc[0])
+    rot = participant_rotations(frame, basis_ref, params["align"])[pid]
+    window = int(params.get("windows", {}).get("length", 120))
+    p = Personalizer(stage1=params["stage1"], stage2=params["stage2"], pitch=pers.get("pitch"),
+                     seed=int(params.get("seed", 0)), window=window, metrics=params.get("metrics"))
+    p.fit(frame, model, rotation=rot["R"], name=str(participant_dir))
+    alignment = {"participant": pid, "reference": {"basis": basis_ref.tolist(), "source": ref_source},
+                 **rot, "pitch": p.pitch_}
+    extra = {"checkpoint": str(checkpoint), "participant_dir": str(participant_dir), "reference": ref_source,
+             "rotation_angle_deg": float(rot["rotation_angle_deg"]),
+             "pretrained": {k: meta.get(k) for k in ("stage", "best_epoch", "val_phase_loss") if k in meta}}
+    p.write(out, alignment=alignment, meta=extra)
+    return p
+
+
+# --- command line ------------------------------------------------------------------------------
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    """The arguments of ``gaittools personalize`` / ``python -m gaittools.personalize``."""
+    p = parser or argparse.ArgumentParser(prog="python -m gaittools.personalize",
+                                          description="Personalize a pre-trained gait-phase model for one participant.")
+    p.add_argument("--checkpoint", required=True, help="pre-trained checkpoint (data/models/pretrained/<arch>.pt)")
+    p.add_argument("--participant-dir", required=True, help="one participant's exoskeleton logs (docs/formats.md §2)")
+    p.add_argument("--participants", default=None,
+                   help="participants.csv (default: participants.csv beside the participant folder)")
+    p.add_argument("--out", required=True, help="run folder for the outputs")
+    p.add_argument("--params", default="params.yaml", help="params file (default params.yaml)")
+    p.add_argument("--reference", default=None,
+                   help="alignment.json with the reference basis (default: personalize.reference_alignment "
+                        "when that file exists, else the canonical frame)")
+    return p
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    from gaittools.params import load_params
+
+    params = load_params(args.params)
+    p = personalize(checkpoint=args.checkpoint, participant_dir=args.participant_dir, out=args.out,
+                    params=params, participants=args.participants, reference=args.reference)
+    r = p.run_["rmse_pct"]
+    print(f"{p.participant_} ({p.run_['arch']}): RMSE baseline {r['baseline']:.2f} %GC, Stage 1 {r['stage1']:.2f}, "
+          f"Stage 1+2 {r['stage2']:.2f}; {p.stage2_.update_count_} updates / {len(p.cycles_)} cycles; "
+          f"pitch {p.pitch_['source']}; outputs in {args.out}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m gaittools.personalize …``; errors are printed as one line, exit status 2."""
+    args = build_parser().parse_args(argv)
+    try:
+        return run_cli(args)
+    except (ValueError, FileNotFoundError, KeyError) as exc:
+        print(f"gaittools personalize: error: {exc}", file=sys.stderr)
+        return 2
+
+
+__all__ = [
+    "PersonalizeError",
+    "Personalizer",
+    "build_parser",
+    "ingest_participant",
+    "load_reference_basis",
+    "main",
+    "personalize",
+    "prepare_participant",
+    "report_markdown",
+]
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,252 @@
+"""Personalization of one participant: alignment + trustworthy pitch, the whole pipeline on a table,
+the FSR outside every model input, outputs, and the command line on the tiny raw cohort."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from gaittools.cli import main as cli_main
+from gaittools.conventions import ACC_CHANNELS, GYR_CHANNELS, STATIC_TRIAL
+from gaittools.io import DataFormatError
+from gaittools.models import build_model
+from gaittools.models.checkpoint import load_checkpoint, save_checkpoint
+from gaittools.personalize import (
+    ADAPTERS_FILE,
+    PersonalizeError,
+    Personalizer,
+    ingest_participant,
+    load_reference_basis,
+    main,
+    prepare_participant,
+)
+from gaittools.stage2 import STAGES, assert_same_samples, evaluation_dataset, load_adapters, predict_dataset
+from test_stage1 import participant_frame, tiny_model
+
+
+def _rot(deg_x: float, deg_y: float, deg_z: float) -> np.ndarray:
+    ax, ay, az = np.radians([deg_x, deg_y, deg_z])
+    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+MOUNT = _rot(20.0, -10.0, 95.0)  # device = MOUNT @ canonical, so R = MOUNT.T aligns it
+
+
+@pytest.fixture(scope="module")
+def canonical() -> pd.DataFrame:
+    return participant_frame(n_trials=4, n_cycles=6, seed=2)
+
+
+@pytest.fixture(scope="module")
+def mounted() -> pd.DataFrame:
+    return participant_frame(n_trials=4, n_cycles=6, seed=2, rotation=MOUNT)
+
+
+# --- alignment and pitch -------------------------------------------------------------------------
+def test_alignment_applied_and_logged_pitch_kept(canonical, mounted):
+    out, rep = prepare_participant(mounted, rotation=MOUNT.T)
+    for c in (*ACC_CHANNELS, *GYR_CHANNELS):
+        np.testing.assert_allclose(out[c], canonical[c], atol=1e-4)
+    assert rep["source"] == "logged" and rep["checked_on"] == "NA_T1" and rep["correlation"] > 0.9
+    np.testing.assert_array_equal(out["pitch"], mounted["pitch"])
+    np.testing.assert_array_equal(out["fsr"], mounted["fsr"])  # only acc/gyr/pitch are touched
+
+
+def test_missing_pitch_is_computed_causally_and_reported(canonical):
+    no_pitch = participant_frame(n_trials=4, n_cycles=6, seed=2, with_pitch=False)
+    out, rep = prepare_participant(no_pitch, rotation=np.eye(3))
+    assert rep["source"] == "complementary" and "no (finite) pitch" in rep["reason"]
+    walk = out["trial"] != STATIC_TRIAL
+    assert np.isfinite(out["pitch"]).all()
+    truth = canonical.loc[walk, "pitch"].to_numpy()
+    assert np.corrcoef(out.loc[walk, "pitch"], truth)[0, 1] > 0.9
+    # causal: the pitch of the first half of a trial does not depend on its second half
+    trial = no_pitch[no_pitch["trial"] == "PD_T3"]
+    half = len(trial) // 2
+    short = pd.concat([no_pitch[no_pitch["trial"] == "NA_T1"], trial.iloc[:half]])
+    out_short, _ = prepare_participant(short, rotation=np.eye(3))
+    np.testing.assert_array_equal(out_short.loc[out_short["trial"] == "PD_T3", "pitch"].to_numpy(),
+                                  out.loc[out["trial"] == "PD_T3", "pitch"].to_numpy()[:half])
+
+
+def test_pitch_failing_the_check_is_replaced_everywhere(canonical):
+    bad = canonical.copy()
+    rng = np.random.default_rng(0)
+    bad["pitch"] = (np.cumsum(rng.normal(0, 0.05, len(bad)))).astype(np.float32)  # unrelated to the gyro
+    out, rep = prepare_participant(bad, rotation=np.eye(3))
+    assert rep["source"] == "complementary" and "failed the consistency check" in rep["reason"]
+    assert rep["correlation"] is not None and rep["correlation"] < 0.8
+    ok, _ = prepare_participant(canonical.assign(pitch=np.full(len(canonical), np.nan, np.float32)),
+                                rotation=np.eye(3))
+    np.testing.assert_array_equal(out["pitch"], ok["pitch"])  # the same causal filter on every trial
+
+
+def test_reference_basis_sources(tmp_path):
+    b, src = load_reference_basis(None)
+    assert np.array_equal(b, np.eye(3)) and "canonical" in src
+    (tmp_path / "a.json").write_text(json.dumps({"reference": {"basis": MOUNT.tolist()}}))
+    b, _ = load_reference_basis(tmp_path / "a.json")
+    np.testing.assert_allclose(b, MOUNT)
+    (tmp_path / "b.json").write_text(json.dumps({"participants": {}}))
+    with pytest.raises(PersonalizeError, match=r"b.json: no reference basis"):
+        load_reference_basis(tmp_path / "b.json")
+    with pytest.raises(PersonalizeError, match="not found"):
+        load_reference_basis(tmp_path / "c.json")
+
+
+# --- the pipeline on a table ---------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def pretrained(tiny_params, canonical):
+    return tiny_model("tcn", tiny_params, canonical)
+
+
+def _personalizer(tiny_params, **kw):
+    return Personalizer(stage1=tiny_params["stage1"], stage2={**tiny_params["stage2"], **kw},
+                        pitch=tiny_params["personalize"]["pitch"], seed=tiny_params["seed"],
+                        metrics=tiny_params["metrics"])
+
+
+@pytest.fixture(scope="module")
+def fitted(tiny_params, mounted, pretrained):
+    return _personalizer(tiny_params).fit(mounted, pretrained, rotation=MOUNT.T)
+
+
+def test_every_stage_is_scored_on_the_same_samples_after_the_first_trial(fitted):
+    s = fitted.samples_
+    assert_same_samples(s)
+    assert set(s["stage"]) == set(STAGES)
+    assert "NA_T1" not in set(s["trial"]) and STATIC_TRIAL not in set(s["trial"])
+    assert set(fitted.summary_) == set(STAGES)
+    n = len(fitted.cycles_)
+    assert fitted.run_["n_cycles"] == n and all(v["n_cycles"] == n for v in fitted.summary_.values())
+    c = fitted.cycles_
+    for col in ("rmse_pct", "rmse_pct_stage1", "rmse_pct_baseline"):
+        assert c[col].notna().all()
+    # the participant's figure is the mean of its cycles
+    assert fitted.summary_["stage2"]["rmse_pct"] == pytest.approx(c["rmse_pct"].mean())
+    assert fitted.summary_["baseline"]["rmse_pct"] == pytest.approx(c["rmse_pct_baseline"].mean())
+
+
+def test_the_fsr_is_in_no_model_input(tiny_params, mounted, pretrained, fitted):
+    garbage = mounted.copy()
+    garbage["fsr"] = np.random.default_rng(1).normal(0, 1e6, len(garbage)).astype(np.float32)
+    other = _personalizer(tiny_params).fit(garbage, pretrained, rotation=MOUNT.T)
+    cols = ["sin_hat", "cos_hat", "tau_dot_hat"]
+    np.testing.assert_array_equal(other.samples_[cols].to_numpy(), fitted.samples_[cols].to_numpy())
+    np.testing.assert_array_equal(other.cycles_["triggered"], fitted.cycles_["triggered"])
+
+
+def test_outputs_reload(tiny_params, fitted, tmp_path):
+    paths = fitted.write(tmp_path / "run", alignment={"R": MOUNT.T.tolist()})
+    for key in ("samples", "cycles", "run", "stage1", "adapters", "alignment", "report_json", "report_md"):
+        assert paths[key].is_file(), key
+    m1, meta = load_checkpoint(paths["stage1"])
+    assert meta["stage"] == "stage1" and meta["l_ref"] == fitted.l_ref_
+    ev = evaluation_dataset(fitted.frame_)
+    s1 = fitted.samples_[fitted.samples_["stage"] == "stage1"][["sin_hat", "cos_hat", "tau_dot_hat"]]
+    np.testing.assert_allclose(predict_dataset(m1, ev), s1.to_numpy(), atol=1e-6)
+    net, _ = load_adapters(tmp_path / "run" / ADAPTERS_FILE, m1)
+    x, _ = ev.batch(np.arange(30))
+    with torch.no_grad():
+        torch.testing.assert_close(net(x), fitted.stage2_.model_(x))
+    run = json.loads(paths["run"].read_text())
+    assert run["update_count"] == fitted.stage2_.update_count_ and run["pitch_source"] == "logged"
+    assert np.allclose(run["R"], MOUNT.T)
+    md = paths["report_md"].read_text()
+    assert "| Stage 1+2 |" in md and "pre-trained, aligned" in md
+
+
+def test_personalizer_rejects_bad_input(tiny_params, canonical, pretrained):
+    two = pd.concat([canonical, canonical.assign(participant="S02")])
+    with pytest.raises(PersonalizeError, match="one participant"):
+        _personalizer(tiny_params).fit(two, pretrained, rotation=np.eye(3))
+    with pytest.raises(PersonalizeError, match="personalize.pitch"):
+        Personalizer(pitch={"min_corr": 0.5}).fit(canonical, pretrained, rotation=np.eye(3))
+
+
+# --- raw logs and the command line ---------------------------------------------------------------
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory, tiny_params) -> Path:
+    torch.manual_seed(0)
+    model = build_model("lstm", **tiny_params["models"]["lstm"])
+    path = tmp_path_factory.mktemp("ckpt") / "lstm.pt"
+    save_checkpoint(path, model, arch="lstm", config=model.config, meta={"stage": "pretrain"})
+    return path
+
+
+@pytest.fixture(scope="module")
+def params_file(tmp_path_factory, tiny_params) -> Path:
+    import yaml
+
+    p = {**tiny_params, "personalize": {**tiny_params["personalize"], "reference_alignment": None}}
+    path = tmp_path_factory.mktemp("params") / "params.yaml"
+    path.write_text(yaml.safe_dump(p))
+    return path
+
+
+def test_cli_personalizes_a_participant_from_raw_logs(tiny_raw, checkpoint, params_file, tmp_path, capsys):
+    out = tmp_path / "S04"
+    rc = cli_main(["personalize", "--checkpoint", str(checkpoint), "--participant-dir",
+                   str(tiny_raw["exo"] / "S04"), "--out", str(out), "--params", str(params_file)])
+    assert rc == 0, capsys.readouterr().err
+    for name in ("alignment.json", "stage1.pt", "stage2_adapters.pt", "samples.parquet", "cycles.parquet",
+                 "run.json", "report.md", "report.json"):
+        assert (out / name).is_file(), name
+    report = json.loads((out / "report.json").read_text())
+    assert report["participant"] == "S04" and report["calibration_trial"] != "NA_T1"  # S04 lacks NA_T1
+    assert report["calibration_trial"] not in report["evaluated_trials"]
+    assert set(report["rmse_pct"]) == set(STAGES)
+    align = json.loads((out / "alignment.json").read_text())
+    assert align["walk_trial"] == report["calibration_trial"] and "canonical" in align["reference"]["source"]
+    assert "S04" in capsys.readouterr().out
+
+
+def test_ingest_participant_equals_the_cohort_ingestion(tiny_raw, tiny_interim, tiny_params):
+    one = ingest_participant(tiny_raw["exo"] / "S01", ingest_cfg=tiny_params["ingest"]["exo"])
+    cohort = tiny_interim["exo"]
+    ref = cohort[cohort["participant"] == "S01"].reset_index(drop=True)
+    pd.testing.assert_frame_equal(one.reset_index(drop=True), ref, check_categorical=False)
+
+
+def test_raw_input_errors_name_the_file(tiny_raw, tiny_params, checkpoint, params_file, tmp_path, capsys):
+    cfg = tiny_params["ingest"]["exo"]
+    with pytest.raises(PersonalizeError, match="participant folder not found"):
+        ingest_participant(tmp_path / "S09", ingest_cfg=cfg)
+    lonely = tmp_path / "lonely" / "S01"
+    shutil.copytree(tiny_raw["exo"] / "S01", lonely)
+    with pytest.raises(PersonalizeError, match="participants table not found"):
+        ingest_participant(lonely, ingest_cfg=cfg)
+    table = tmp_path / "participants.csv"
+    shutil.copy(tiny_raw["exo"] / "participants.csv", table)
+    renamed = tmp_path / "S07"
+    shutil.copytree(tiny_raw["exo"] / "S01", renamed)
+    with pytest.raises(PersonalizeError, match=r"participant S07 .* is not in the table"):
+        ingest_participant(renamed, participants=table, ingest_cfg=cfg)
+    broken = lonely / "PD_T2.csv"
+    broken.write_text("t_ms,acc_x_g\n0,1\n")
+    with pytest.raises(DataFormatError) as exc:
+        ingest_participant(lonely, participants=table, ingest_cfg=cfg)
+    assert str(exc.value).startswith(str(broken))
+    rc = main(["--checkpoint", str(checkpoint), "--participant-dir", str(lonely), "--participants", str(table),
+               "--out", str(tmp_path / "out"), "--params", str(params_file)])
+    err = capsys.readouterr().err
+    assert rc == 2 and str(broken) in err and not (tmp_path / "out").exists()
+
+
+def test_python_dash_m_entry_point(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "gaittools.personalize", "--checkpoint", str(tmp_path / "x.pt"),
+                          "--participant-dir", str(tmp_path), "--out", str(tmp_path / "o"),
+                          "--params", str(Path(__file__).parent / "params_tiny.yaml")],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "x.pt" in res.stderr and "not found" in res.stderr

@@ -27,8 +27,9 @@ ingest:
     filter: zero_phase          # zero_phase (sosfiltfilt, offline corpus, keeps timing vs HS labels) | causal (~40 ms delay)
     time_tolerance: 0.1         # max deviation of one time step from 1/rate, fraction of a step (larger = gap / wrong rate)
     max_nan_run: 5              # missing samples per run that are interpolated (200 Hz); a longer run is an error
-    turn_threshold_deg: 10.0    # heading change between consecutive strides (heel trajectory) above which a cycle turns
-    turn_neighbours: 1          # cycles on each side of a turning cycle excluded too
+    turn_threshold_deg: 2.5     # walker's heading change over one cycle (from the heel trajectory) above which it turns
+    turn_neighbours: 0          # cycles on each side of a turning cycle excluded too
+    heel_lead_strides: 0.25     # the heel lands ~1/4 stride ahead of the body: centres the heading change on the cycle
     heel_horizontal_axes: [x, y]  # heel-trajectory axes spanning the floor
     split:                      # participants of each pre-training split (GaitPrint ids); others are ignored
       train: [S001, S002, S003, S004]
@@ -43,7 +44,9 @@ ingest:
     fsr_on_counts: 800          # heel FSR hysteresis: loaded at >= on, unloaded at <= off (ADC counts)
     fsr_off_counts: 600
     refractory_s: 0.4           # minimum time between heel strikes
-    hs_timing: crossing         # crossing (interpolated on-threshold crossing) | sample (first loaded sample)
+    hs_timing: crossing         # crossing (interpolated on-threshold crossing) | onset (rise leaves the baseline) | sample
+    onset_sigma: 5.0            # onset timing only: level = unloaded baseline + 5 noise SD,
+    onset_max_s: 0.15           #   searched back at most 0.15 s from the on crossing
     trim_first: 1               # steady state: always drop the first / last cycle of a trial,
     trim_last: 1
     trim_extra: 1               # ... and up to 1 more at each end whose duration deviates from the

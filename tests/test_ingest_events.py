@@ -7,6 +7,7 @@ import pytest
 
 from gaittools.ingest._events import (
     apply_refractory,
+    heading_change_per_cycle_deg,
     heel_strikes_from_contact,
     heel_strikes_from_fsr,
     hysteresis_state,
@@ -79,13 +80,26 @@ def test_heading_and_turns_from_heel_positions():
     heads = np.concatenate([np.zeros(6), np.radians([22.5, 67.5, 112.5, 157.5]), np.full(6, np.pi)])
     xy = np.vstack([[0.0, 0.0], np.cumsum(1.3 * np.column_stack([np.cos(heads), np.sin(heads)]), axis=0)])
     np.testing.assert_allclose(stride_headings_deg(heel_xy=xy)[:6], 0.0, atol=1e-9)
+    change = heading_change_per_cycle_deg(heel_xy=xy, heel_lead=0.25)
+    assert change.size == heads.size
+    np.testing.assert_allclose(change[[4, 5, 8, 11]], [0.0, 0.75 * 11.25, 45.0, 0.25 * 11.25], atol=1e-9)
+    assert change.sum() == pytest.approx(180.0)  # the whole turn, shared over the cycles
     turning = turning_cycles(heel_xy=xy, threshold_deg=10.0, neighbours=0)
-    # strides 5 (entry, 22.5° to the next) … 10 (exit) change heading by more than 10°
-    np.testing.assert_array_equal(np.flatnonzero(turning), [5, 6, 7, 8, 9, 10])
+    np.testing.assert_array_equal(np.flatnonzero(turning), [6, 7, 8, 9, 10])
     wide = turning_cycles(heel_xy=xy, threshold_deg=10.0, neighbours=1)
-    np.testing.assert_array_equal(np.flatnonzero(wide), [4, 5, 6, 7, 8, 9, 10, 11])
+    np.testing.assert_array_equal(np.flatnonzero(wide), [5, 6, 7, 8, 9, 10, 11])
     straight = np.column_stack([np.arange(10) * 1.3, 0.01 * np.sin(np.arange(10))])
-    assert not turning_cycles(heel_xy=straight, threshold_deg=10.0, neighbours=1).any()
+    assert not turning_cycles(heel_xy=straight, threshold_deg=2.5, neighbours=1).any()
+
+
+def test_heading_change_on_a_circle_is_stride_over_radius():
+    radius, stride = 12.0, 1.4
+    a = np.arange(15) * stride / radius
+    xy = radius * np.column_stack([np.sin(a), 1 - np.cos(a)])
+    expected = np.degrees(stride / radius)  # per cycle, whatever the heel lead
+    np.testing.assert_allclose(heading_change_per_cycle_deg(heel_xy=xy, heel_lead=0.25), expected, rtol=1e-9)
+    clockwise = xy * [1.0, -1.0]
+    np.testing.assert_allclose(heading_change_per_cycle_deg(heel_xy=clockwise), -expected, rtol=1e-9)
 
 
 def test_heading_wraps_around_180_degrees():

@@ -16,7 +16,7 @@ SPLIT = {"train": ["S001", "S002"], "val": ["S003"], "test": []}
 
 
 def _cfg(**over):
-    cfg = {"split": SPLIT, "turn_threshold_deg": 10.0, "turn_neighbours": 1}
+    cfg = {"split": SPLIT}  # the class defaults otherwise
     cfg.update(over)
     return cfg
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-HS_TIMINGS: tuple[str, ...] = ("sample", "crossing")
+HS_TIMINGS: tuple[str, ...] = ("sample", "crossing", "onset")
 
 
 def heel_strikes_from_contact(*, contact: np.ndarray, time_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -51,6 +51,23 @@ def apply_refractory(*, times_s: np.ndarray, refractory_s: float) -> np.ndarray:
     return keep
 
 
+def _crossing_times(*, x: np.ndarray, t: np.ndarray, after: np.ndarray, level: float | np.ndarray) -> np.ndarray:
+    """Linear-interpolated time at which ``x`` rises through ``level`` between samples after-1 and after."""
+    x0, x1 = x[after - 1], x[after]
+    frac = np.clip((level - x0) / np.where(x1 > x0, x1 - x0, 1.0), 0.0, 1.0)
+    return t[after - 1] + frac * (t[after] - t[after - 1])
+
+
+def unloaded_baseline(*, fsr: np.ndarray, state: np.ndarray) -> tuple[float, float]:
+    """(median, robust SD) of the FSR counts while unloaded (hysteresis state False)."""
+    free = np.asarray(fsr, dtype=np.float64)[~state]
+    if free.size < 2:
+        return float(np.min(fsr)), 1.0
+    med = float(np.median(free))
+    sd = 1.4826 * float(np.median(np.abs(free - med)))
+    return med, max(sd, 1.0)
+
+
 def heel_strikes_from_fsr(
     *,
     fsr: np.ndarray,
@@ -59,15 +76,23 @@ def heel_strikes_from_fsr(
     off_counts: float,
     refractory_s: float,
     timing: str = "crossing",
+    onset_sigma: float = 5.0,
+    onset_max_s: float = 0.15,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Heel strikes of a heel-FSR signal: (sample indices, times in s).
 
     The FSR loads (``>= on_counts``) at heel contact and unloads (``<= off_counts``) at heel-off;
     a heel strike is an unloaded → loaded transition of the hysteresis state, and a strike within
     ``refractory_s`` of the previous kept strike is dropped (bounces, double peaks). The index is
-    the first loaded sample. ``timing``: ``"sample"`` reports that sample's time; ``"crossing"``
-    interpolates linearly the instant the signal crossed ``on_counts`` between the previous sample
-    and it (sub-sample timing, still causal up to one sample).
+    the first loaded sample. ``timing``:
+
+    - ``"sample"``: that sample's time;
+    - ``"crossing"``: the instant the signal crossed ``on_counts``, interpolated linearly between
+      the previous sample and it;
+    - ``"onset"``: the instant the rise left the unloaded baseline — the last upward crossing of
+      baseline + ``onset_sigma`` × noise SD (both estimated from the trial's unloaded samples)
+      within ``onset_max_s`` before the on crossing (else the on crossing). A slowly rising, weak
+      heel reaches the on threshold tens of ms after contact; its onset does not lag.
     """
     if timing not in HS_TIMINGS:
         raise ValueError(f"HS timing must be one of {HS_TIMINGS}, got {timing!r}")
@@ -76,10 +101,19 @@ def heel_strikes_from_fsr(
     state = hysteresis_state(x=x, on=on_counts, off=off_counts)
     idx = np.flatnonzero(state[1:] & ~state[:-1]) + 1
     times = t[idx]
-    if timing == "crossing" and idx.size:
-        x0, x1 = x[idx - 1], x[idx]
-        frac = np.clip((on_counts - x0) / np.where(x1 > x0, x1 - x0, 1.0), 0.0, 1.0)
-        times = t[idx - 1] + frac * (t[idx] - t[idx - 1])
+    if timing in ("crossing", "onset") and idx.size:
+        times = _crossing_times(x=x, t=t, after=idx, level=on_counts)
+    if timing == "onset" and idx.size:
+        base, sd = unloaded_baseline(fsr=x, state=state)
+        level = min(base + onset_sigma * sd, on_counts)
+        dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+        lookback = max(int(round(onset_max_s / dt)), 1)
+        back = idx[:, None] - np.arange(1, lookback + 1)[None, :]  # (n_hs, lookback), nearest first
+        below = (back >= 0) & (x[np.clip(back, 0, None)] <= level)
+        found = below.any(axis=1)
+        j = back[np.arange(idx.size), np.argmax(below, axis=1)]  # last sample at/below the level
+        onset = _crossing_times(x=x, t=t, after=np.clip(j + 1, 1, None), level=level)
+        times = np.where(found, onset, times)
     keep = apply_refractory(times_s=times, refractory_s=refractory_s)
     return idx[keep], times[keep]
 
@@ -98,23 +132,38 @@ def _wrap_deg(a: np.ndarray) -> np.ndarray:
     return (a + 180.0) % 360.0 - 180.0
 
 
-def turning_cycles(*, heel_xy: np.ndarray, threshold_deg: float, neighbours: int) -> np.ndarray:
+def heading_change_per_cycle_deg(*, heel_xy: np.ndarray, heel_lead: float = 0.25) -> np.ndarray:
+    """Signed heading change of the walker over each cycle (deg), from heel positions at the HS.
+
+    Stride j (heel at HS j → heel at HS j+1) has the chord heading θ_j; consecutive chords differ
+    by d_j = θ_{j+1} − θ_j (wrapped). The central difference D_j = (d_{j−1} + d_j) / 2 is the
+    heading change per stride around the chord's midpoint, which lies (heel_lead + ½) stride
+    after the body's position at HS j, because the heel lands about ``heel_lead`` (¼) stride
+    ahead of the body. The cycle's own change, centred ½ stride after HS j, is therefore
+    interpolated as (1 − heel_lead) D_j + heel_lead D_{j−1}. One-sided at the ends. Returns
+    (n_hs − 1,) values.
+    """
+    theta = stride_headings_deg(heel_xy=heel_xy)
+    n = theta.size
+    if n < 2:
+        return np.zeros(n)
+    d = _wrap_deg(np.diff(theta))  # (n-1,)
+    central = np.empty(n)
+    central[0], central[-1] = d[0], d[-1]
+    central[1:-1] = 0.5 * (d[:-1] + d[1:])
+    previous = np.concatenate([[central[0]], central[:-1]])
+    return (1.0 - heel_lead) * central + heel_lead * previous
+
+
+def turning_cycles(*, heel_xy: np.ndarray, threshold_deg: float, neighbours: int,
+                   heel_lead: float = 0.25) -> np.ndarray:
     """Which cycles are turning: (n_hs - 1,) bool, from the heel position at each HS (n_hs, 2).
 
-    A cycle turns when its stride's heading differs from the previous or the next stride's by
-    more than ``threshold_deg`` (deg per stride). ``neighbours`` more cycles on each side of a
-    turning cycle are flagged too (the entry into and exit from a turn).
+    A cycle turns when the walker's heading changes over it by more than ``threshold_deg``
+    (:func:`heading_change_per_cycle_deg`). ``neighbours`` more cycles on each side of a turning
+    cycle are flagged too (to exclude the entry into and exit from a turn more widely).
     """
-    heading = stride_headings_deg(heel_xy=heel_xy)
-    n = heading.size
-    if n == 0:
-        return np.zeros(0, dtype=bool)
-    change = np.abs(_wrap_deg(np.diff(heading)))  # between stride j and j+1, (n-1,)
-    turn_rate = np.zeros(n)
-    if n > 1:
-        turn_rate[1:] = change
-        turn_rate[:-1] = np.maximum(turn_rate[:-1], change)
-    turning = turn_rate > threshold_deg
+    turning = np.abs(heading_change_per_cycle_deg(heel_xy=heel_xy, heel_lead=heel_lead)) > threshold_deg
     if neighbours > 0 and turning.any():
         kernel = np.ones(2 * int(neighbours) + 1)
         turning = np.convolve(turning.astype(float), kernel, mode="same") > 0

@@ -9,9 +9,9 @@ Per participant (row of ``participants.csv``, :func:`gaittools.io.read_exo_parti
   logger already runs at 100 Hz, so signals are neither filtered nor resampled (they are what the
   exoskeleton's estimator sees online);
 - heel strikes from the FSR: hysteresis (``fsr_on_counts`` / ``fsr_off_counts``) and a refractory
-  period (``refractory_s``); the HS time is the interpolated crossing of the on threshold
-  (``hs_timing: crossing``) or the first loaded sample (``sample``). A walking trial whose FSR
-  never reaches the on threshold is an error;
+  period (``refractory_s``); the HS time is the onset of the rise from the unloaded baseline
+  (``hs_timing: onset``), the interpolated crossing of the on threshold (``crossing``) or the first
+  loaded sample (``sample``). A walking trial whose FSR never reaches the on threshold is an error;
 - steady-state trim as the paper ("the first one to two and the last one to two cycles"):
   always ``trim_first`` / ``trim_last`` cycles, plus up to ``trim_extra`` more at each end while
   the next cycle's duration deviates more than ``trim_extra_deviation`` from the trial's median.
@@ -53,7 +53,11 @@ class ExoIngestion:
     refractory_s:
         Minimum time between two heel strikes (s).
     hs_timing:
-        ``crossing`` (interpolated on-threshold crossing) or ``sample`` (first loaded sample).
+        ``onset`` (the rise leaves the unloaded baseline), ``crossing`` (interpolated on-threshold
+        crossing) or ``sample`` (first loaded sample).
+    onset_sigma, onset_max_s:
+        ``onset`` timing: the level baseline + onset_sigma × noise SD of the unloaded FSR, searched
+        back at most onset_max_s (s) from the on crossing.
     trim_first, trim_last, trim_extra, trim_extra_deviation:
         Steady-state trim (see :func:`gaittools.ingest._events.steady_cycles`).
 
@@ -72,6 +76,8 @@ class ExoIngestion:
         fsr_off_counts: float = 600.0,
         refractory_s: float = 0.4,
         hs_timing: str = "crossing",
+        onset_sigma: float = 5.0,
+        onset_max_s: float = 0.15,
         trim_first: int = 1,
         trim_last: int = 1,
         trim_extra: int = 1,
@@ -86,6 +92,8 @@ class ExoIngestion:
         self.fsr_off_counts = fsr_off_counts
         self.refractory_s = refractory_s
         self.hs_timing = hs_timing
+        self.onset_sigma = onset_sigma
+        self.onset_max_s = onset_max_s
         self.trim_first = trim_first
         self.trim_last = trim_last
         self.trim_extra = trim_extra
@@ -177,6 +185,7 @@ class ExoIngestion:
         _, hs_times = heel_strikes_from_fsr(
             fsr=trial.fsr, time_s=trial.time_s, on_counts=self.fsr_on_counts,
             off_counts=self.fsr_off_counts, refractory_s=self.refractory_s, timing=self.hs_timing,
+            onset_sigma=self.onset_sigma, onset_max_s=self.onset_max_s,
         )
         if hs_times.size < 2:
             log.warning("%s: %d heel strike(s) from the FSR: no complete cycle", trial.path, hs_times.size)

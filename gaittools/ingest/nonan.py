@@ -6,8 +6,9 @@ Per trial (``_prepare_trial``):
    (:func:`gaittools.io.read_gaitprint_trial`, SI units);
 2. heel strikes at 200 Hz from contact 0 → 1000 (time of the first contact sample);
 3. turns from the heel trajectory: the heading of each stride (heel displacement between
-   consecutive HS) and the heading change to its neighbours, above ``turn_threshold_deg`` → the
-   cycle turns, and ``turn_neighbours`` cycles on each side are excluded as well;
+   consecutive HS) gives the walker's heading change over each cycle
+   (:func:`gaittools.ingest._events.heading_change_per_cycle_deg`); above ``turn_threshold_deg``
+   the cycle turns, and ``turn_neighbours`` cycles on each side can be excluded as well;
 4. 4th-order Butterworth low-pass at 10 Hz — zero-phase (``filter: zero_phase``, default) so the
    signals keep their timing relative to the heel-strike labels; a causal filter would delay them
    by ≈ 40 ms, which a model would learn as a phase offset that is absent from the unfiltered
@@ -60,9 +61,12 @@ class NonanIngestion:
     max_nan_run:
         Longest run of missing samples (200 Hz) filled by interpolation; longer is an error.
     turn_threshold_deg:
-        Heading change between consecutive strides (deg) above which a cycle turns.
+        Heading change of the walker over one cycle (deg) above which the cycle turns.
     turn_neighbours:
         Cycles on each side of a turning cycle that are excluded too.
+    heel_lead_strides:
+        How far (in strides) the heel lands ahead of the body at heel strike (¼), used to centre
+        the heading change on the cycle.
     heel_horizontal_axes:
         The two heel-trajectory axes spanning the floor (MR3: ``[x, y]``, z up).
 
@@ -81,8 +85,9 @@ class NonanIngestion:
         filter: str = "zero_phase",  # noqa: A002 - the params key
         time_tolerance: float = 0.1,
         max_nan_run: int = 5,
-        turn_threshold_deg: float = 10.0,
-        turn_neighbours: int = 1,
+        turn_threshold_deg: float = 2.5,
+        turn_neighbours: int = 0,
+        heel_lead_strides: float = 0.25,
         heel_horizontal_axes: tuple[str, str] | list[str] = ("x", "y"),
     ) -> None:
         self.split = split
@@ -96,6 +101,7 @@ class NonanIngestion:
         self.max_nan_run = max_nan_run
         self.turn_threshold_deg = turn_threshold_deg
         self.turn_neighbours = turn_neighbours
+        self.heel_lead_strides = heel_lead_strides
         self.heel_horizontal_axes = heel_horizontal_axes
 
     # -- validation of the parameters ------------------------------------------------------------
@@ -188,6 +194,7 @@ class NonanIngestion:
             trial=trial, labels=labels, target_rate_hz=self.target_rate_hz, lowpass_hz=self.lowpass_hz,
             lowpass_order=self.lowpass_order, filter_mode=self.filter,
             turn_threshold_deg=self.turn_threshold_deg, turn_neighbours=self.turn_neighbours,
+            heel_lead=self.heel_lead_strides,
             heel_axes=tuple(_AXES.index(a) for a in self.heel_horizontal_axes),
         )
         return cols, sum(trial.nan_filled.values())
@@ -208,6 +215,7 @@ def prepare_gaitprint_trial(
     filter_mode: str,
     turn_threshold_deg: float,
     turn_neighbours: int,
+    heel_lead: float = 0.25,
     heel_axes: tuple[int, int] = (0, 1),
 ) -> dict[str, np.ndarray]:
     """One read GaitPrint trial → the interim columns of that trial (steps 2–6 of the module doc)."""
@@ -217,7 +225,8 @@ def prepare_gaitprint_trial(
         log.warning("%s: %d heel strike(s) in Contact %s: no complete cycle", trial.path, hs_idx.size,
                     labels.side)
     heel_xy = trial.heel[hs_idx][:, list(heel_axes)]
-    straight = ~turning_cycles(heel_xy=heel_xy, threshold_deg=turn_threshold_deg, neighbours=turn_neighbours)
+    straight = ~turning_cycles(heel_xy=heel_xy, threshold_deg=turn_threshold_deg, neighbours=turn_neighbours,
+                               heel_lead=heel_lead)
     signals = np.column_stack([trial.acc, trial.gyr, trial.pitch[:, None]])
     filtered = lowpass(x=signals, cutoff_hz=lowpass_hz, order=lowpass_order, rate_hz=trial.rate_hz,
                        mode=filter_mode)

@@ -14,8 +14,136 @@ data:
   interim_exo: data/interim/exo.parquet
 
 # The synthetic cohort (gaittools.simulate). Owned by the simulator; see gaittools/simulate.
-simulate:
-  n_healthy: 25
+simulate:                       # the tiny cohort: simulates in about 2 s
+  n_healthy: 6                  # tiny: S001..S006 (ingest.nonan.split: 4 / 1 / 1)
+  healthy:
+    trials_per_participant: 1
+    trial_duration_s: 40.0      # tiny: short trials, each with a straight and a bend
+    height_cm: [155, 190]
+    cycle_s_mean: 1.10          # participant mean cycle duration ~ N(mean, between_sd), clipped to range
+    cycle_s_between_sd: 0.04
+    cycle_s_range: [1.03, 1.17]
+    cycle_cv: 0.015             # within-trial coefficient of variation of cycle durations
+    cycle_rho: 0.8              # lag-1 correlation of successive cycle durations (drift)
+    stance_fraction: [0.59, 0.62]
+    heel_off_fraction: [0.34, 0.40]
+    stride_per_height: [0.76, 0.86]
+    pitch_scale_sd: 0.07        # log-SD of the participant's thigh-pitch range scale
+    pitch_offset_sd_deg: 2.0
+    phase_shift_sd: 0.01        # cycles
+    harmonic_sd_deg: 0.8        # shape perturbation, SD/k on harmonic k
+    asymmetry_sd_deg: 0.5       # left leg vs right leg
+    cycle_scale_sd: 0.025       # per-cycle range (log-SD) and offset, AR(1) across cycles
+    cycle_offset_sd_deg: 0.7
+    cycle_process_rho: 0.6
+    abduction_amp_deg: [3.0, 6.0]  # thigh ab/adduction, once per cycle (+ second harmonic)
+    rotation_amp_deg: [3.0, 7.0]   # thigh internal/external rotation
+    bounce_m: [0.018, 0.028]    # vertical pelvis oscillation amplitude (twice per cycle)
+    sway_m: [0.015, 0.03]       # lateral (once per cycle)
+    speed_fluctuation: [0.03, 0.07]
+    step_width_m: [0.08, 0.14]
+    heel_lift_m: [0.18, 0.26]
+  track:
+    length_m: 200.0
+    turn_radius_m: 12.0
+    transition_m: 3.0           # curvature ramps into and out of the bends
+    start_offset_m: [20.0, 40.0]  # tiny: start on the first straight, a bend follows
+    turning_truth_deg: 3.0      # truth: a cycle is turning if the heading changes by at least this
+  body:
+    hip_height_per_height: 0.53
+    thigh_length_per_height: 0.245
+    shank_length_per_height: 0.246
+    hip_half_width_m: [0.08, 0.10]
+    sensor_distance_m: [0.15, 0.25]
+    sensor_lateral_m: 0.075
+  gaitprint_imu:                # Noraxon-like sensors: canonical axes + a few degrees
+    acc_noise_mg: 6.0
+    acc_bias_mg: 5.0
+    gyro_noise_dps: 0.4
+    gyro_bias_dps: 0.6
+    pitch_noise_deg: 0.03       # MR3 orientation output is smooth
+    pitch_offset_deg: 0.5
+    pitch_drift_deg: 0.3
+    mount_max_deg: 4.0
+  exo_imu:                      # ICM-20948 on the exoskeleton: other axis convention + up to 15 deg
+    acc_noise_mg: 3.0
+    acc_bias_mg: 4.0
+    gyro_noise_dps: 0.25
+    gyro_bias_dps: 1.0
+    pitch_noise_deg: 0.2
+    pitch_offset_deg: 2.0
+    pitch_drift_deg: 0.3
+    mount_max_deg: 15.0
+  artifacts:
+    impact_g: [0.8, 1.8]        # heel-strike transient along the thigh
+    impact_freq_hz: 18.0
+    impact_decay_s: 0.02
+    wobble_kick_deg: [2.0, 4.0] # strap wobble kicked at heel strike
+    wobble_freq_hz: 11.0
+    wobble_decay_s: 0.04
+    wobble_noise_deg: 0.25      # narrow-band wobble while walking (RMS)
+  stroke:
+    participants: [S01, S04]    # tiny: two of the paper's participants (S04 lacks NA_T1)
+    missing_trials: {S04: [NA_T1]}            # not written (data-logging failure in the paper)
+    trials_per_condition: 5
+    walkway_m: 7.0
+    standing_s: [0.8, 1.5]      # quiet standing before and after walking in each trial
+    static_s: 5.0
+    cycle_s_mean: 1.45          # cohort mean of the participant means (re-centred after the draws)
+    cycle_s_between_sd: 0.17
+    cycle_s_range: [1.15, 1.80]
+    cycle_cv: 0.09
+    cycle_rho: 0.5
+    stance_fraction: [0.57, 0.63]
+    heel_off_fraction: [0.40, 0.48]
+    stride_length_m: [0.70, 0.85]  # 8-10 complete cycles on the walkway
+    pitch_scale_sd: 0.08
+    pitch_offset_deg: [0.0, 6.0]  # more flexed thigh posture
+    harmonic_sd_deg: 2.0
+    ext_reduction: [0.4, 0.75]  # fraction of terminal-stance extension lost
+    flex_reduction: [0.15, 0.4] # fraction of swing flexion lost
+    warp_beta: [-0.4, 0.4]      # timing warp of the pitch profile
+    circumduction_deg: [3.0, 8.0]  # extra abduction in swing
+    hip_hike_m: [0.005, 0.02]
+    stand_pitch_deg: [-2.0, 6.0]
+    abduction_amp_deg: [2.0, 5.0]
+    rotation_amp_deg: [3.0, 7.0]
+    bounce_m: [0.01, 0.02]
+    sway_m: [0.02, 0.04]
+    speed_fluctuation: [0.03, 0.08]
+    cycle_scale_sd: 0.06
+    cycle_offset_sd_deg: 1.5
+    cycle_process_rho: 0.5
+    condition:                  # participant-specific change per condition (SDs of the draws)
+      duration_sd: 0.07         # log-SD of the cycle-duration factor
+      range_sd: 0.10            # log-SD of the pitch-range factor
+      warp_sd: 0.10
+      shape_sd_deg: 1.5
+      stance_sd: 0.012
+      circumduction_sd: 0.25    # log-SD
+      offset_sd_deg: 1.5
+    fatigue_per_trial:          # linear drift over the session's walking trials (centred)
+      duration: 0.006
+      range: -0.006
+    transient:                  # gait initiation and termination on the walkway
+      start_phase: [0.35, 0.5]  # phase of the instrumented leg when walking starts
+      stop_phase: [0.25, 0.4]   # phase walked after the last heel strike
+      duration_factors_start: [1.35, 1.12]
+      duration_factors_stop: [1.12, 1.35]
+      stride_factors_start: [0.55, 0.85]
+      stride_factors_stop: [0.85, 0.55]
+      ramp_cycles: 1.0
+  fsr:
+    baseline: [50, 400]         # ADC counts of the unloaded heel
+    noise_sd: 20
+    gain: [1.5, 3.0]            # counts = base + asymptote (4095 - base)(1 - exp(-gain * load)), clipped
+    asymptote: 1.15             # the divider's asymptote above full scale: strong heels rail at 4095
+    weak_heel: [S04]            # paretic heel with weak loading
+    weak_gain: [0.5, 0.7]
+    rise_s: 0.008
+    fall_s: 0.03
+    loading_peak: [0.15, 0.35]
+    standing_load: [0.5, 0.7]
 
 ingest:
   nonan:                        # gaittools.ingest.nonan (GaitPrint CSVs → data/interim/nonan.parquet)

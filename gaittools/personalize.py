@@ -319,6 +319,95 @@ class Personalizer:
         return paths
 
 
+def _mean_cycle_rmse(pred: np.ndarray, ev: Any, codes: np.ndarray, n_cycles: int) -> float:
+    from gaittools.stage2 import _cycle_rmse_pct
+
+    target = ev.targets[torch.from_numpy(ev.ends)].numpy()
+    return float(np.mean(_cycle_rmse_pct(pred=pred, target=target, codes=codes, n_cycles=n_cycles)))
+
+
+def stage1_candidates(pretrained: nn.Module, frame: pd.DataFrame, *, stage1: Mapping[str, Any], seed: int,
+                      lrs: Sequence[float], lambdas: Sequence[float] = (), epochs: Sequence[int],
+                      methods: Sequence[str] = ("lwf",), window: int = 120, name: str = "table",
+                      keep_snapshots: bool = False) -> tuple[pd.DataFrame, dict[tuple, dict]]:
+    """Every Stage 1 candidate of a LOSO grid on ONE prepared participant (:func:`prepare_participant`).
+
+    One training per (method, lr, λ) (FT: per lr, λ is None), trained to ``max(epochs)`` with a
+    snapshot at every count; every snapshot is scored by its ``l_ref`` and by ``rmse_pct``, the mean
+    cycle RMSE (%GC) of its predictions over the participant's evaluated samples (the subsequent
+    trials), the LOSO selection figure of the paper. ``stage1`` gives the other keys (batch_size,
+    dropout). Returns (one row per candidate: participant, method, lr, lwf_lambda, epochs, l_ref,
+    rmse_pct, n_cycles, train_time_s of its (method, lr, λ) run; and, with ``keep_snapshots``,
+    ``{(method, lr, λ, epochs): state_dict}``).
+    """
+    from gaittools.stage2 import _cycle_segments
+
+    calib = calibration_dataset(frame, window=window, name=name)
+    ev = evaluation_dataset(frame, window=window, name=name)
+    meta = ev.meta.iloc[ev.ends]
+    trial_codes = np.searchsorted(ev.trial_offsets, ev.ends, side="right") - 1
+    bounds = _cycle_segments(trial_codes=trial_codes, cycle=meta["cycle"].to_numpy())
+    codes = np.repeat(np.arange(bounds.size - 1), np.diff(bounds))
+    pid = str(frame["participant"].iloc[0])
+    rows: list[dict[str, Any]] = []
+    snaps: dict[tuple, dict] = {}
+    base = {k: v for k, v in stage1.items() if k not in ("method", "lr", "lwf_lambda", "epochs")}
+    for method in methods:
+        lam_list: list[float | None] = [None] if method == "ft" else [float(x) for x in lambdas]
+        if not lam_list:
+            raise PersonalizeError("stage1 grid: LwF candidates need at least one lwf_lambda")
+        for lr in lrs:
+            for lam in lam_list:
+                kw = {"method": method, "lr": float(lr), "epochs": list(epochs)}
+                if lam is not None:
+                    kw["lwf_lambda"] = lam
+                cal = stage1_from_params(base, seed=int(seed), **kw).fit(pretrained, calib)
+                for e in cal.epochs_:
+                    m = cal.model_at(e)
+                    pred = predict_dataset(m, ev)
+                    rows.append({"participant": pid, "method": method, "lr": float(lr), "lwf_lambda": lam,
+                                 "epochs": int(e), "l_ref": cal.l_ref_[e],
+                                 "rmse_pct": _mean_cycle_rmse(pred, ev, codes, bounds.size - 1),
+                                 "n_cycles": int(bounds.size - 1), "train_time_s": cal.train_time_s_})
+                    if keep_snapshots:
+                        snaps[(method, float(lr), lam, int(e))] = cal.snapshots_[e]
+    return pd.DataFrame(rows), snaps
+
+
+def select_stage1(candidates: pd.DataFrame) -> dict[str, Any]:
+    """The paper's Stage 1 LOSO choice from the candidate rows of the training-side participants:
+    the lowest mean (over participants) ``rmse_pct``, the lower epoch count on a tie. Returns the
+    chosen (method, lr, lwf_lambda, epochs) and its mean RMSE; every configuration must have been
+    scored on the same participants."""
+    keys = ["method", "lr", "lwf_lambda", "epochs"]
+    c = candidates.assign(lwf_lambda=candidates["lwf_lambda"].astype(object).where(
+        candidates["lwf_lambda"].notna(), None))
+    g = c.groupby(keys, dropna=False, sort=False).agg(rmse_pct=("rmse_pct", "mean"),
+                                                      n=("participant", "nunique")).reset_index()
+    if g["n"].nunique() != 1:
+        raise PersonalizeError("select_stage1: configurations were scored on different participants")
+    best = g.sort_values(["rmse_pct", "epochs"], kind="mergesort").iloc[0]
+    lam = best["lwf_lambda"]
+    return {"method": str(best["method"]), "lr": float(best["lr"]),
+            "lwf_lambda": None if lam is None or (isinstance(lam, float) and np.isnan(lam)) else float(lam),
+            "epochs": int(best["epochs"]), "rmse_pct": float(best["rmse_pct"]), "n_participants": int(best["n"])}
+
+
+def select_stage2(candidates: pd.DataFrame, *, keys: Sequence[str] = ("lr", "r", "alpha", "gamma")) -> dict[str, Any]:
+    """The paper's Stage 2 LOSO choice: the lowest mean prequential ``rmse_pct`` over the
+    training-side participants, the lower mean ``update_count`` on a tie. ``candidates`` has one row
+    per (participant, configuration) with columns ``keys``, ``rmse_pct`` and ``update_count``."""
+    g = candidates.groupby(list(keys), sort=False).agg(
+        rmse_pct=("rmse_pct", "mean"), update_count=("update_count", "mean"),
+        n=("participant", "nunique")).reset_index()
+    if g["n"].nunique() != 1:
+        raise PersonalizeError("select_stage2: configurations were scored on different participants")
+    best = g.sort_values(["rmse_pct", "update_count"], kind="mergesort").iloc[0]
+    return {**{k: best[k].item() if hasattr(best[k], "item") else best[k] for k in keys},
+            "rmse_pct": float(best["rmse_pct"]), "update_count": float(best["update_count"]),
+            "n_participants": int(best["n"])}
+
+
 def report_markdown(run: Mapping[str, Any]) -> str:
     """The short human report of one personalization run."""
     s = run["summary"]
@@ -522,6 +611,9 @@ __all__ = [
     "personalize",
     "prepare_participant",
     "report_markdown",
+    "select_stage1",
+    "select_stage2",
+    "stage1_candidates",
 ]
 
 if __name__ == "__main__":

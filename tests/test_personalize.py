@@ -43,6 +43,15 @@ def _rot(deg_x: float, deg_y: float, deg_z: float) -> np.ndarray:
 MOUNT = _rot(20.0, -10.0, 95.0)  # device = MOUNT @ canonical, so R = MOUNT.T aligns it
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Single-threaded torch in this module (the machine's cores are shared); restored after."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def canonical() -> pd.DataFrame:
     return participant_frame(n_trials=4, n_cycles=6, seed=2)
@@ -250,3 +259,37 @@ def test_python_dash_m_entry_point(tmp_path):
                           "--params", str(Path(__file__).parent / "params_tiny.yaml")],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "x.pt" in res.stderr and "not found" in res.stderr
+
+
+# --- LOSO grid helpers ---------------------------------------------------------------------------
+def test_stage1_candidates_score_every_snapshot_of_one_run_per_cell(tiny_params, canonical, pretrained):
+    from gaittools.personalize import select_stage1, stage1_candidates
+
+    prepared, _ = prepare_participant(canonical, rotation=np.eye(3))
+    rows, snaps = stage1_candidates(pretrained, prepared, stage1=tiny_params["stage1"], seed=1, lrs=[1e-3, 3e-3],
+                                    lambdas=[0.1], epochs=[1, 2], methods=("lwf", "ft"), keep_snapshots=True)
+    assert len(rows) == 2 * 2 * 2 and len(snaps) == 8
+    assert rows.loc[rows["method"] == "ft", "lwf_lambda"].isna().all()
+    # a snapshot's score is the mean cycle RMSE of its model on the evaluated samples
+    fitted = Personalizer(stage1={**tiny_params["stage1"], "lr": 3e-3, "epochs": [2]},
+                          stage2=tiny_params["stage2"], seed=1).fit(prepared, pretrained, rotation=np.eye(3))
+    row = rows[(rows["method"] == "lwf") & (rows["lr"] == 3e-3) & (rows["epochs"] == 2)].iloc[0]
+    assert row["rmse_pct"] == pytest.approx(fitted.summary_["stage1"]["rmse_pct"], rel=1e-6)
+    assert row["l_ref"] == pytest.approx(fitted.l_ref_)
+    two = pd.concat([rows, rows.assign(participant="S02", rmse_pct=rows["rmse_pct"] + 1)])
+    choice = select_stage1(two)
+    best = rows.groupby(["method", "lr", "epochs"], dropna=False)["rmse_pct"].mean().min() + 0.5
+    assert choice["rmse_pct"] == pytest.approx(best) and choice["n_participants"] == 2
+
+
+def test_selection_tie_breaks():
+    from gaittools.personalize import select_stage1, select_stage2
+
+    c1 = pd.DataFrame({"participant": ["S01"] * 3, "method": "lwf", "lr": 1e-4, "lwf_lambda": 0.1,
+                       "epochs": [20, 5, 10], "rmse_pct": [3.0, 3.0, 4.0]})
+    assert select_stage1(c1)["epochs"] == 5
+    c2 = pd.DataFrame({"participant": ["S01", "S01", "S02", "S02"], "lr": 1e-4, "r": 16, "alpha": 32,
+                       "gamma": [1, 2, 1, 2], "rmse_pct": [3.0, 3.5, 3.0, 2.5], "update_count": [40, 10, 40, 10]})
+    assert select_stage2(c2)["gamma"] == 2  # equal mean RMSE, fewer updates
+    with pytest.raises(PersonalizeError, match="different participants"):
+        select_stage2(c2.iloc[:3])

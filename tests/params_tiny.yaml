@@ -36,6 +36,10 @@ simulate:                       # the tiny cohort: simulates in about 2 s
     cycle_scale_sd: 0.025       # per-cycle range (log-SD) and offset, AR(1) across cycles
     cycle_offset_sd_deg: 0.7
     cycle_process_rho: 0.6
+    stride_cv: 0.015            # per-cycle stride-length variation (log-SD, AR(1))
+    knee_scale_sd: 0.08         # knee-flexion profile scale (distractor shank/foot columns)
+    left_lag_sd: 0.01           # left heel strike at half a cycle + N(0, sd) cycles
+    foot_placement_sd_m: 0.01   # lateral scatter of the heel landing points
     abduction_amp_deg: [3.0, 6.0]  # thigh ab/adduction, once per cycle (+ second harmonic)
     rotation_amp_deg: [3.0, 7.0]   # thigh internal/external rotation
     bounce_m: [0.018, 0.028]    # vertical pelvis oscillation amplitude (twice per cycle)
@@ -114,6 +118,8 @@ simulate:                       # the tiny cohort: simulates in about 2 s
     cycle_scale_sd: 0.06
     cycle_offset_sd_deg: 1.5
     cycle_process_rho: 0.5
+    stride_cv: 0.04
+    static_sway_deg: 0.4        # postural sway of the thigh in the static trial (amplitude)
     condition:                  # participant-specific change per condition (SDs of the draws)
       duration_sd: 0.07         # log-SD of the cycle-duration factor
       range_sd: 0.10            # log-SD of the pitch-range factor

@@ -115,14 +115,13 @@ def draw_participant(*, seed: int, pid: str, cfg: Section) -> HealthyParticipant
                              peak_at=float(rng.normal(0.15, 0.05)), second=float(rng.uniform(0.0, 1.5)),
                              second_peak_at=float(rng.uniform(0, 1)))
         patterns[side] = LegPattern(pitch_coefs=coefs, abd_coefs=abd, rot_coefs=rot)
-        knees[side] = KNEE_FLEXION_COEFS * float(np.exp(rng.normal(0.0, 0.08)))
-    hip = HipMotion(hip_height_m=0.0, hip_half_width_m=0.0,
-                    bounce_m=float(uniform_in(rng, hc.range("bounce_m", lo=0, hi=0.1))),
-                    sway_m=float(uniform_in(rng, hc.range("sway_m", lo=0, hi=0.1))),
-                    speed_fluctuation=float(uniform_in(rng, hc.range("speed_fluctuation", lo=0, hi=0.3))))
+        knees[side] = KNEE_FLEXION_COEFS * float(np.exp(rng.normal(0.0, hc.num("knee_scale_sd", lo=0))))
+    bounce = float(uniform_in(rng, hc.range("bounce_m", lo=0, hi=0.1)))
+    sway = float(uniform_in(rng, hc.range("sway_m", lo=0, hi=0.1)))
+    fluct = float(uniform_in(rng, hc.range("speed_fluctuation", lo=0, hi=0.3)))
     body = draw_body(rng=rng, body=body_c, height_cm=height)
-    hip = HipMotion(hip_height_m=body.hip_height_m, hip_half_width_m=body.hip_half_width_m, bounce_m=hip.bounce_m,
-                    sway_m=hip.sway_m, speed_fluctuation=hip.speed_fluctuation)
+    hip = HipMotion(hip_height_m=body.hip_height_m, hip_half_width_m=body.hip_half_width_m, bounce_m=bounce,
+                    sway_m=sway, speed_fluctuation=fluct)
     mount = imu_c.num("mount_max_deg", lo=0, hi=45)
     mounting = {
         "right": kin.random_rotation(rng=rng, max_deg=mount),
@@ -135,7 +134,7 @@ def draw_participant(*, seed: int, pid: str, cfg: Section) -> HealthyParticipant
         offset_deg=offset, patterns=patterns, knee_coefs=knees, hip=hip, body=body,
         step_width_m=float(uniform_in(rng, hc.range("step_width_m", lo=0, hi=0.4))),
         heel_lift_m=float(uniform_in(rng, hc.range("heel_lift_m", lo=0.02, hi=0.5))),
-        left_lag=float(rng.normal(0.0, 0.01)), mounting=mounting, bias=bias,
+        left_lag=float(rng.normal(0.0, hc.num("left_lag_sd", lo=0, hi=0.2))), mounting=mounting, bias=bias,
     )
 
 
@@ -218,7 +217,8 @@ def simulate_trial(*, seed: int, part: HealthyParticipant, trial: int, cfg: Sect
     for side in ("right", "left"):
         procs[side] = cycle_processes(rng=rng, n_cycles=knot_k.size + 2, first_cycle=-4, scale=part.scale,
                                       offset_deg=part.offset_deg, scale_sd=scale_sd, offset_sd=offset_sd, rho=rho_c)
-    stride_vals = part.stride_m * np.exp(ar1(rng=rng, n=knot_k.size + 2, sd=0.015, rho=0.6))
+    stride_vals = part.stride_m * np.exp(ar1(rng=rng, n=knot_k.size + 2, sd=hc.num("stride_cv", lo=0, hi=0.5),
+                                             rho=rho_c))
     stride = smooth_process(knots_phi=np.arange(knot_k.size + 2) - 4 + 0.5, values=stride_vals)
 
     # --- path and pelvis trajectory
@@ -273,7 +273,8 @@ def simulate_trial(*, seed: int, part: HealthyParticipant, trial: int, cfg: Sect
         e = ev[side]
         arc_hs = np.interp(e["hs"], t, tr.arc_m) + 0.25 * part.stride_m
         sign = -1.0 if side == "right" else 1.0
-        lateral = sign * (0.5 * part.step_width_m + 0.01 * rng.standard_normal(e["hs"].size))
+        lateral = sign * (0.5 * part.step_width_m + hc.num("foot_placement_sd_m", lo=0, hi=0.2)
+                          * rng.standard_normal(e["hs"].size))
         heel[side] = _heel_trajectory(t=t, phi_leg=tr.phi, phase_levels_hs=e["levels"], t_hs=e["hs"], t_ho=e["ho"],
                                       arc_at_hs=arc_hs, lateral=lateral, lift_m=part.heel_lift_m, path=path)
         heel[side] += 0.001 * rng.standard_normal(heel[side].shape)

@@ -239,7 +239,8 @@ def simulate_walk(*, seed: int, part: StrokeParticipant, condition: str, k: int,
     env = walking_envelope(phi_start=phi_a, ramp_in=ramp, phi_stop=n_hs + stop, ramp_out=ramp)
     stride_vals = np.full(n_hs + 1, 1.0)
     stride_vals[0], stride_vals[1], stride_vals[n_hs - 1], stride_vals[n_hs] = ss0, ss1, se0, se1
-    stride_vals *= np.exp(ar1(rng=rng, n=n_hs + 1, sd=0.04, rho=0.5))
+    stride_vals *= np.exp(ar1(rng=rng, n=n_hs + 1, sd=sc.num("stride_cv", lo=0, hi=0.5),
+                               rho=sc.num("cycle_process_rho", lo=0, hi=0.99)))
     knots_c = np.arange(n_hs + 1) + 0.5
     path = straight_path(distance_m=3.0 * walkway + 5.0, heading_rad=float(rng.uniform(-np.pi, np.pi)))
     probe = trajectory(t=t, phase=phase, path=path, hip=part.hip,
@@ -309,7 +310,7 @@ def simulate_static(*, seed: int, part: StrokeParticipant, cfg: Section, keep_tr
     t = np.arange(n) * dt
     f_sway = rng.uniform(0.15, 0.5, size=3)
     ph = rng.uniform(0, 2 * np.pi, size=3)
-    amp = DEG_TO_RAD * np.array([0.4, 0.3, 0.3])
+    amp = DEG_TO_RAD * sc.num("static_sway_deg", lo=0, hi=5) * np.array([1.0, 0.75, 0.75])
     ang = amp[:, None] * np.sin(2 * np.pi * f_sway[:, None] * t + ph[:, None])
     rate = amp[:, None] * 2 * np.pi * f_sway[:, None] * np.cos(2 * np.pi * f_sway[:, None] * t + ph[:, None])
     pitch = DEG_TO_RAD * part.pattern.stand_pitch_deg + ang[0]

@@ -49,3 +49,64 @@ stages:
     metrics:
       - metrics/ingest_exo.json:
           cache: false
+
+  align:
+    cmd: python stages/align.py
+    deps:
+      - stages/align.py
+      - gaittools/align.py
+      - ${data.interim_nonan}
+      - ${data.interim_exo}
+    params:
+      - align
+    outs:
+      - ${align.output}
+
+  pretrain:
+    matrix:
+      arch: ${pretrain.archs}
+    cmd: python stages/pretrain.py ${item.arch}
+    deps:
+      - stages/pretrain.py
+      - gaittools/pretrain.py
+      - gaittools/windows.py
+      - gaittools/losses.py
+      - gaittools/models
+      - gaittools/metrics
+      - ${data.interim_nonan}
+    params:
+      - seed
+      - windows
+      - metrics
+      - models.${item.arch}
+      - pretrain
+    outs:
+      - ${pretrain.models_dir}/${item.arch}.pt
+    metrics:
+      - ${pretrain.metrics_dir}/${item.arch}.json:
+          cache: false
+    plots:
+      - ${pretrain.plots_dir}/pretrain_${item.arch}.csv:
+          cache: false
+          x: epoch
+          y: val_phase_loss
+
+  baseline:
+    cmd: python stages/baseline.py
+    deps:
+      - stages/baseline.py
+      - gaittools/baseline.py
+      - gaittools/align.py
+      - gaittools/metrics
+      - ${data.interim_exo}
+      - ${align.output}
+      - ${pretrain.models_dir}/lstm.pt
+      - ${pretrain.models_dir}/tcn.pt
+      - ${pretrain.models_dir}/transformer.pt
+    params:
+      - metrics
+      - windows
+      - baseline
+    metrics:
+      - ${baseline.output}:
+          cache: false

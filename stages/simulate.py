@@ -1,7 +1,9 @@
-"""Stage ``simulate``: the synthetic cohort in the real raw formats (only for ``data.source: synthetic``).
+"""Stage ``simulate``: the synthetic cohort in the real raw formats.
 
-Reads ``seed``, ``data.raw_nonan``, ``data.raw_exo``, ``data.truth`` and the ``simulate:`` section
-of params.yaml; writes those three directories. All logic is in :mod:`gaittools.simulate`.
+Reads ``seed``, ``data.synthetic.{nonan,exo,truth}`` and the ``simulate:`` section of params.yaml;
+writes those three directories. It always runs (it takes seconds); which raw folders the ingestion
+reads is chosen by ``data.source`` (gaittools.params.raw_dirs). All logic is in
+:mod:`gaittools.simulate`.
 """
 
 from __future__ import annotations
@@ -15,16 +17,11 @@ from gaittools.simulate import simulate_cohort
 
 def main(argv: list[str]) -> int:
     params = load_params(argv[1] if len(argv) > 1 else "params.yaml")
-    source = get(params, "data.source")
-    if source != "synthetic":
-        print(f"params: data.source is {source!r}: the simulate stage only runs for 'synthetic' "
-              "(bring real files to data.raw_nonan / data.raw_exo instead)", file=sys.stderr)
-        return 2
     summary = simulate_cohort(
         get(params, "simulate"),
-        raw_nonan=Path(get(params, "data.raw_nonan")),
-        raw_exo=Path(get(params, "data.raw_exo")),
-        truth=Path(get(params, "data.truth")),
+        raw_nonan=Path(get(params, "data.synthetic.nonan")),
+        raw_exo=Path(get(params, "data.synthetic.exo")),
+        truth=Path(get(params, "data.synthetic.truth")),
         seed=int(get(params, "seed")),
     )
     print(" ".join(f"{k}={v}" for k, v in summary.items()))

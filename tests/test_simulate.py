@@ -271,7 +271,7 @@ def test_a_failed_run_keeps_the_previous_cohort(tiny_params, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["exo", "nonan", "truth"]
 
 
-def test_stage_script_reads_params_and_refuses_real_data(tiny_params, tmp_path):
+def test_stage_script_reads_params_and_writes_the_synthetic_folders(tiny_params, tmp_path):
     import importlib.util
 
     import yaml
@@ -283,13 +283,16 @@ def test_stage_script_reads_params_and_refuses_real_data(tiny_params, tmp_path):
 
     params = copy.deepcopy(tiny_params)
     params["simulate"] = _small_cfg(params["simulate"])
-    params["data"].update(raw_nonan=str(tmp_path / "raw/nonan"), raw_exo=str(tmp_path / "raw/exo"),
-                          truth=str(tmp_path / "raw/truth"))
+    params["data"]["synthetic"] = {"nonan": str(tmp_path / "raw/nonan"), "exo": str(tmp_path / "raw/exo"),
+                                   "truth": str(tmp_path / "raw/truth")}
     p = tmp_path / "params.yaml"
     p.write_text(yaml.safe_dump(params))
     assert main(["simulate", str(p)]) == 0
     assert len(list((tmp_path / "raw/nonan").glob("*.csv"))) == 2
     assert (tmp_path / "raw/truth/mounting.json").is_file()
+    # data.source only chooses what the ingestion reads: the simulation is the same either way
+    before = {q.name: q.read_bytes() for q in (tmp_path / "raw/nonan").glob("*.csv")}
     params["data"]["source"] = "real"
     p.write_text(yaml.safe_dump(params))
-    assert main(["simulate", str(p)]) == 2
+    assert main(["simulate", str(p)]) == 0
+    assert {q.name: q.read_bytes() for q in (tmp_path / "raw/nonan").glob("*.csv")} == before

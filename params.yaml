@@ -200,14 +200,17 @@ metrics:
 align:
   nominal_flexion_axis:        # device axis pointing to the participant's right on a RIGHT-thigh device;
     nonan: [0.0, 1.0, 0.0]     # a left-side device is turned by a half-turn about superior (sign flips)
-    exo: [0.0, 1.0, 0.0]
+    exo: [0.0, 0.0, 1.0]     # the ICM-20948 of the exo: x anterior, y superior, z lateral on a right thigh
   min_pitch_corr: 0.5          # |corr(w.p, dpitch/dt)| from which the pitch sign check is conclusive
   on_sign_disagreement: error  # error | warn (keep the side rule) when a conclusive pitch check disagrees
-  reference:                   # GaitPrint has no static trial: quasi-static mid-stance samples stand in
+  reference:                   # GaitPrint has no static trial: what stands in for it (gaittools/align.py)
     split: train
-    pitch_max_deg: 5.0         # thigh near vertical
-    gyro_max_rad_s: 2.5        # slow stance crossing (~1 rad/s), not the swing crossing (4-6 rad/s)
+    g_source: pitch_corrected_cycles  # mean specific force over whole cycles turned by the mean pitch about p
+                               # | whole_cycles (no correction) | quasi_static (mid-stance samples below)
+    pitch_max_deg: 5.0         # quasi_static: thigh near vertical
+    gyro_max_rad_s: 2.5        # quasi_static: slow stance crossing (~1 rad/s), not swing (4-6 rad/s)
     min_samples: 50            # per participant
+  output: data/processed/alignment.json
 
 # Causal windows and normalization (gaittools.windows).
 windows:
@@ -239,6 +242,35 @@ pretrain:
     - lstm
     - tcn
     - transformer
+  models_dir: data/models/pretrained   # <arch>.pt
+  metrics_dir: metrics/pretrain        # <arch>.json (Table S2 on the test participants)
+  plots_dir: metrics/plots             # pretrain_<arch>.csv (per-epoch history)
+  num_threads: 2
+  progress: true
+  val_stride: 4                # model selection on every 4th val window (L_phase); the test report uses all
+  eval_batch_size: 2048
+  train:                       # defaults of every architecture; pretrain.<arch> overrides
+    lr: 0.001                  # Adam
+    epochs: 8
+    batch_size: 256            # windows per step
+    train_stride: 10           # every 10th training window of each trial (0.1 s apart; CPU time)
+    weight_decay: 0.0
+    lr_schedule: cosine        # constant | cosine (over all steps)
+    sequence_training: true    # models with an exact sequence form (TCN) train on contiguous chunks
+    chunk_outputs: 256         # outputs per chunk (chunk = 119 + 256 samples)
+    grad_clip: 1.0             # max gradient norm (null: off)
+  lstm:
+    train_stride: 20
+  tcn:
+    epochs: 8                  # chunk training: every epoch covers all stride-1 windows
+  transformer:
+    train_stride: 5
+  grid:                        # architecture grid search (the paper's Table S1 idea); off by default
+    enabled: false
+    epochs: 3                  # per candidate; ranked by val L_phase, the best is then trained in full
+    lstm: {hidden_size: [32, 64], num_layers: [1, 2]}
+    tcn: {channels: [16, 32], kernel_size: [3, 5]}
+    transformer: {d_model: [32, 64], n_layers: [1, 2]}
 
 # Stage 1 calibration on the first walking trial (gaittools.stage1).
 stage1:
@@ -273,3 +305,8 @@ personalize:
   pitch:                       # gaittools.pitch.trustworthy_pitch, in the aligned frame
     min_correlation: 0.8       # corr(dpitch/dt, gyr_y) on the calibration trial below which the logged pitch is replaced
     time_constant_s: 1.0       # complementary-filter crossover
+
+# Zero-shot baseline on the stroke cohort (gaittools.baseline).
+baseline:
+  output: metrics/baseline.json
+

@@ -38,18 +38,20 @@ the side rule stands. ``on_sign_disagreement="warn"`` keeps the side rule with a
 
 Reference basis (GaitPrint has no static trial)
 -----------------------------------------------
-The stand-in for static standing is the set of *quasi-static mid-stance samples*: retained samples
-with the thigh near vertical (``|pitch| ≤ ref_pitch_max_deg``) and a small angular velocity
-(``‖ω‖ ≤ ref_gyro_max_rad_s``). That selects the slow stance-phase crossing of the vertical
-(‖ω‖ ≈ 1 rad/s), and excludes the fast swing crossing (‖ω‖ ≈ 4–6 rad/s) whose tangential and
-centripetal accelerations tilt the specific force. Near vertical, the thigh orientation is what it
-is in standing (pitch ≈ 0 by definition), the hip's vertical bounce changes only the magnitude,
-not the direction, and the centripetal term points along the thigh (superior), so the normalized
-mean is a close stand-in for the standing gravity direction. The whole-cycle mean specific force
-(the other candidate) averages out linear acceleration but is tilted by the mean thigh pitch over
-the cycle (several degrees of flexion); it is computed as a diagnostic and its angle to the chosen
-``g`` is recorded. ``g`` and ``p`` are computed per training participant and averaged (unit
-vectors, renormalized) over the training participants; the per-participant spread is recorded.
+The stand-in for static standing (``reference.g_source``, default ``pitch_corrected_cycles``) is
+the mean specific force over the retained (whole, straight) cycles, rotated about the flexion axis
+by the mean thigh pitch of the same samples. Over whole cycles the linear accelerations of the
+thigh average out (the hip returns to the same velocity), so the mean specific force points "up";
+but it is "up" as seen by a thigh flexed by its mean walking angle (several degrees), and a thigh
+flexed by θ sees "up" turned by −θ about the flexion axis, so rotating by +mean(pitch) gives the
+reading of a vertical thigh, i.e. of standing (pitch 0 = thigh vertical, conventions.py). Two
+alternatives are computed as diagnostics for every participant: ``whole_cycles`` (no pitch
+correction: tilted by the mean pitch) and ``quasi_static`` (retained samples with
+``|pitch| ≤ pitch_max_deg`` and ``‖ω‖ ≤ gyro_max_rad_s``: the slow stance crossing of the vertical,
+biased by the stance-phase adduction and by any pitch offset). On the default synthetic cohort the
+chosen stand-in lies 1.7° from the true superior axis of the GaitPrint sensors, against 6.5° for
+both alternatives. ``g`` and ``p`` are computed per training participant and averaged (unit vectors,
+renormalized) over the training participants; the per-participant spread is recorded.
 
 What alignment cannot undo
 --------------------------
@@ -369,16 +371,42 @@ def _quasi_static_mask(frame: pd.DataFrame, *, pitch_max_deg: float, gyro_max_ra
             & (w <= gyro_max_rad_s))
 
 
+def _rotate_about(*, v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotate vector ``v`` by ``angle`` (rad, right-handed) about unit ``axis`` (Rodrigues)."""
+    k = _unit(axis, name="axis")
+    v = np.asarray(v, dtype=np.float64)
+    return v * np.cos(angle) + np.cross(k, v) * np.sin(angle) + k * np.dot(k, v) * (1.0 - np.cos(angle))
+
+
+def _pitch_corrected_gravity(*, acc: np.ndarray, pitch: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """The standing gravity direction from walking samples: the mean specific force (linear
+    accelerations average out over whole cycles) rotated by the mean pitch about the flexion axis
+    ``p`` (a thigh flexed by θ sees "up" turned by −θ about p, so +mean(θ) undoes the mean flexion)."""
+    mean_dir = _mean_direction(acc=acc)
+    theta = float(np.mean(np.asarray(pitch, dtype=np.float64)))
+    return _unit(_rotate_about(v=mean_dir, axis=p, angle=theta), name="pitch-corrected gravity")
+
+
+G_SOURCES: tuple[str, ...] = ("pitch_corrected_cycles", "whole_cycles", "quasi_static")
+"""Stand-ins for the static standing trial of the reference (see the module docstring)."""
+
+
 def reference_basis(nonan: pd.DataFrame, params: Mapping[str, Any]) -> tuple[np.ndarray, dict[str, Any]]:
     """The reference basis B_ref from the healthy participants of the interim nonan table of split
     ``reference.split`` (default ``train``: never val, test or stroke).
 
-    ``params`` is the ``align:`` section (keys ``reference.pitch_max_deg``,
-    ``reference.gyro_max_rad_s``, ``reference.min_samples``, ``nominal_flexion_axis.nonan``,
-    ``min_pitch_corr``, ``on_sign_disagreement``). Returns (B_ref, diagnostics).
+    ``params`` is the ``align:`` section (keys ``reference.g_source`` (one of :data:`G_SOURCES`),
+    ``reference.pitch_max_deg``, ``reference.gyro_max_rad_s``, ``reference.min_samples``,
+    ``nominal_flexion_axis.nonan``, ``min_pitch_corr``, ``on_sign_disagreement``). Per participant:
+    p from PCA of the gyro over its retained samples (sign by side = right, pitch-checked) and the
+    three g candidates; the chosen g and p are averaged over the participants (unit vectors,
+    renormalized). Returns (B_ref, diagnostics with every candidate, so they can be compared).
     """
     ref = params["reference"]
     split = str(ref.get("split", "train"))
+    g_source = str(ref.get("g_source", "pitch_corrected_cycles"))
+    if g_source not in G_SOURCES:
+        raise AlignmentError(f"align.reference.g_source: expected one of {G_SOURCES}, got {g_source!r}")
     sub = nonan[nonan["split"] == split]
     if sub.empty:
         raise AlignmentError(f"nonan table: no samples of split {split!r}")
@@ -389,44 +417,67 @@ def reference_basis(nonan: pd.DataFrame, params: Mapping[str, Any]) -> tuple[np.
     pids = sub["participant"].to_numpy()
     acc_all = sub[list(ACC_CHANNELS)].to_numpy(dtype=np.float64)
     gyr_all = sub[list(GYR_CHANNELS)].to_numpy(dtype=np.float64)
+    pitch_all = sub[PITCH_CHANNEL].to_numpy(dtype=np.float64)
     per: dict[str, Any] = {}
-    gs, ps, g_cycle = [], [], []
+    cands: dict[str, list[np.ndarray]] = {k: [] for k in G_SOURCES}
+    ps = []
     for pid in pd.unique(pids):
         is_p = pids == pid
-        sel_static = is_p & qs
         sel_walk = is_p & retained
-        if sel_static.sum() < int(ref["min_samples"]):
-            raise AlignmentError(
-                f"nonan participant {pid}: {int(sel_static.sum())} quasi-static samples "
-                f"(|pitch| <= {ref['pitch_max_deg']} deg, |w| <= {ref['gyro_max_rad_s']} rad/s), "
-                f"expected at least {ref['min_samples']} (align.reference)")
+        sel_static = is_p & qs
+        if sel_walk.sum() < int(ref["min_samples"]):
+            raise AlignmentError(f"nonan participant {pid}: {int(sel_walk.sum())} retained samples, expected "
+                                 f"at least {ref['min_samples']} (align.reference.min_samples)")
         fb = FunctionalBasis(
             nominal_flexion_axis=params["nominal_flexion_axis"]["nonan"],
             min_pitch_corr=float(params["min_pitch_corr"]),
             on_sign_disagreement=str(params["on_sign_disagreement"]),
-        ).fit(static_acc=acc_all[sel_static], walk_gyr=gyr_all[sel_walk], side="right",
+        ).fit(static_acc=acc_all[sel_walk], walk_gyr=gyr_all[sel_walk], side="right",
               walk_pitch_rate=rate[sel_walk], label=f"nonan participant {pid}")
-        gc = _mean_direction(acc=acc_all[sel_walk])
-        per[str(pid)] = {**fb.diagnostics(), "g_whole_cycles": gc.tolist(),
-                         "angle_g_quasi_static_vs_whole_cycles_deg": _angle_deg(a=fb.g_, b=gc)}
-        gs.append(fb.g_)
+        g = {
+            "whole_cycles": _mean_direction(acc=acc_all[sel_walk]),
+            "pitch_corrected_cycles": _pitch_corrected_gravity(acc=acc_all[sel_walk], pitch=pitch_all[sel_walk],
+                                                               p=fb.p_),
+        }
+        if sel_static.sum() >= int(ref["min_samples"]):
+            g["quasi_static"] = _mean_direction(acc=acc_all[sel_static])
+        elif g_source == "quasi_static":
+            raise AlignmentError(
+                f"nonan participant {pid}: {int(sel_static.sum())} quasi-static samples "
+                f"(|pitch| <= {ref['pitch_max_deg']} deg, |w| <= {ref['gyro_max_rad_s']} rad/s), "
+                f"expected at least {ref['min_samples']} (align.reference)")
+        diag = fb.diagnostics()
+        for k in ("g", "basis", "angle_g_p_deg", "n_static"):
+            diag.pop(k)
+        per[str(pid)] = {
+            **diag,
+            "g_candidates": {k: v.tolist() for k, v in g.items()},
+            "n_quasi_static": int(sel_static.sum()),
+            "mean_pitch_deg": float(np.degrees(np.mean(pitch_all[sel_walk]))),
+            "angle_between_candidates_deg": {
+                f"{a}|{b}": _angle_deg(a=g[a], b=g[b]) for i, a in enumerate(g) for b in list(g)[i + 1:]},
+        }
+        for k, v in g.items():
+            cands[k].append(v)
         ps.append(fb.p_)
-        g_cycle.append(gc)
-    g = _unit(np.mean(gs, axis=0), name="mean reference g")
     p = _unit(np.mean(ps, axis=0), name="mean reference p")
+    g_means = {k: _unit(np.mean(v, axis=0), name=f"mean reference g ({k})") for k, v in cands.items()
+               if len(v) == len(ps)}
+    g = g_means[g_source]
     basis = _basis_from_vectors(g=g, p=p)
-    for pid, gi, pi in zip(per, gs, ps):
-        per[pid]["angle_g_to_mean_deg"] = _angle_deg(a=gi, b=g)
+    for pid, pi in zip(per, ps):
         per[pid]["angle_p_to_mean_deg"] = _angle_deg(a=pi, b=p)
+        per[pid]["angle_g_to_mean_deg"] = _angle_deg(a=np.asarray(per[pid]["g_candidates"][g_source]), b=g)
     diag = {
         "split": split,
         "participants": sorted(per),
+        "g_source": g_source,
         "g": g.tolist(),
         "p": p.tolist(),
         "basis": basis.tolist(),
         "rotation_angle_from_canonical_deg": _rotation_angle_deg(rotation=basis),
-        "g_source": "quasi-static mid-stance samples (retained, |pitch| <= pitch_max_deg, |w| <= gyro_max_rad_s)",
-        "g_whole_cycles_mean": _unit(np.mean(g_cycle, axis=0), name="mean whole-cycle g").tolist(),
+        "g_candidates_mean": {k: v.tolist() for k, v in g_means.items()},
+        "angle_to_chosen_g_deg": {k: _angle_deg(a=v, b=g) for k, v in g_means.items()},
         "per_participant": per,
     }
     return basis, diag
@@ -486,9 +537,35 @@ def rotation_error_deg(estimated: np.ndarray, truth: np.ndarray) -> float:
     return _rotation_angle_deg(rotation=np.asarray(estimated) @ np.asarray(truth).T)
 
 
+CANNOT_UNDO = (
+    "R is one rigid rotation of the sensor frame. It maps a left-side device's axes onto the right-thigh "
+    "reference axes, but the left leg's frontal- and transverse-plane motion (ab/adduction, internal/external "
+    "rotation) stays mirrored relative to a right leg: that is gait, not sensor frame, and no proper rotation "
+    "undoes it. It also biases p (the principal axis tilts the other way), and alignment cannot undo strap "
+    "wobble, a sensor that slides during a session, or the participant's own gait."
+)
+
+
+def alignment_document(nonan: pd.DataFrame, exo: pd.DataFrame, params: Mapping[str, Any]) -> dict[str, Any]:
+    """The content of ``alignment.json``: reference basis and diagnostics, one R per stroke
+    participant with its diagnostics, the parameters used, and the note on what alignment cannot undo."""
+    basis_ref, ref_diag = reference_basis(nonan, params)
+    rots = participant_rotations(exo, basis_ref, params)
+    return {
+        "reference": ref_diag,
+        "participants": rots,
+        "params": {k: v for k, v in params.items() if k != "output"},
+        "convention": "a_aligned = R @ a_device for acc and gyr (pitch unchanged); R = B_ref @ B_target.T; "
+                      "B columns = e_x (superior), e_y (flexion axis, to the right), e_z (anterior)",
+        "cannot_undo": CANNOT_UNDO,
+    }
+
+
 __all__ = [
     "AlignmentError",
+    "CANNOT_UNDO",
     "FunctionalBasis",
+    "alignment_document",
     "apply_alignment",
     "participant_rotations",
     "reference_basis",

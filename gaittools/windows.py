@@ -144,16 +144,19 @@ class WindowDataset(torch.utils.data.Dataset):
         return WindowDataset(signals=self.signals, targets=self.targets, retained=self.retained,
                              trial_offsets=self.trial_offsets, meta=self.meta, window=self.window, ends=ends)
 
-    def subsample(self, stride: int) -> WindowDataset:
-        """Every ``stride``-th valid window end of each trial (stride 1 = all)."""
+    def subsample(self, stride: int, offset: int = 0) -> WindowDataset:
+        """Every ``stride``-th window end of each trial, starting at its ``offset``-th
+        (0 <= offset < stride; stride 1 = all)."""
         if stride < 1:
             raise WindowError(f"stride: expected >= 1, got {stride}")
+        if not 0 <= offset < stride:
+            raise WindowError(f"offset: expected 0 <= offset < stride = {stride}, got {offset}")
         if stride == 1:
             return self
         trial_of_end = np.searchsorted(self.trial_offsets, self.ends, side="right") - 1
         first = np.r_[True, trial_of_end[1:] != trial_of_end[:-1]]
         rank = np.arange(self.ends.size) - np.maximum.accumulate(np.where(first, np.arange(self.ends.size), 0))
-        return self.with_ends(self.ends[rank % stride == 0])
+        return self.with_ends(self.ends[rank % stride == offset])
 
     # --- access -------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -190,8 +193,8 @@ class WindowDataset(torch.utils.data.Dataset):
         Returns ``starts`` (K,) global chunk starts and ``owned`` (K, length) bool: the positions
         that are valid window ends, have a full history inside the chunk and are owned by no earlier
         chunk (each valid end is owned exactly once, so a pass over all chunks equals one pass over
-        all stride-1 windows). Trials shorter than ``length`` give no chunk; their ends are
-        reported by :meth:`uncovered_ends`.
+        all stride-1 windows). Chunks owning nothing are dropped. Trials shorter than ``length``
+        give no chunk; their ends are reported by :meth:`uncovered_ends`.
         """
         w = self.window
         if length < w:
@@ -212,8 +215,9 @@ class WindowDataset(torch.utils.data.Dataset):
                 glob = g + pos
                 own = (pos >= w - 1) & (glob > covered_until) & self.valid_end[glob]
                 covered_until = g + length - 1
-                starts.append(g)
-                owned.append(own)
+                if own.any():  # a chunk that owns no valid end would contribute nothing
+                    starts.append(g)
+                    owned.append(own)
         if not starts:
             return np.zeros(0, dtype=np.int64), np.zeros((0, length), dtype=bool)
         return np.asarray(starts, dtype=np.int64), np.stack(owned)

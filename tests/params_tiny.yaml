@@ -200,14 +200,17 @@ metrics:
 align:
   nominal_flexion_axis:        # device axis pointing to the participant's right on a RIGHT-thigh device;
     nonan: [0.0, 1.0, 0.0]     # a left-side device is turned by a half-turn about superior (sign flips)
-    exo: [0.0, 1.0, 0.0]
+    exo: [0.0, 0.0, 1.0]     # the ICM-20948 of the exo: x anterior, y superior, z lateral on a right thigh
   min_pitch_corr: 0.5          # |corr(w.p, dpitch/dt)| from which the pitch sign check is conclusive
   on_sign_disagreement: error  # error | warn (keep the side rule) when a conclusive pitch check disagrees
-  reference:                   # GaitPrint has no static trial: quasi-static mid-stance samples stand in
+  reference:                   # GaitPrint has no static trial: what stands in for it (gaittools/align.py)
     split: train
-    pitch_max_deg: 5.0         # thigh near vertical
-    gyro_max_rad_s: 2.5        # slow stance crossing (~1 rad/s), not the swing crossing (4-6 rad/s)
+    g_source: pitch_corrected_cycles  # mean specific force over whole cycles turned by the mean pitch about p
+                               # | whole_cycles (no correction) | quasi_static (mid-stance samples below)
+    pitch_max_deg: 5.0         # quasi_static: thigh near vertical
+    gyro_max_rad_s: 2.5        # quasi_static: slow stance crossing (~1 rad/s), not swing (4-6 rad/s)
     min_samples: 50            # per participant
+  output: data/processed/alignment.json
 
 # Causal windows and normalization (gaittools.windows).
 windows:
@@ -239,6 +242,32 @@ pretrain:
     - lstm
     - tcn
     - transformer
+  models_dir: data/models/pretrained
+  metrics_dir: metrics/pretrain
+  plots_dir: metrics/plots
+  num_threads: 1
+  progress: false
+  val_stride: 8
+  eval_batch_size: 1024
+  train:                       # tiny: a couple of cheap epochs
+    lr: 0.003
+    epochs: 2
+    batch_size: 128
+    train_stride: 25
+    weight_decay: 0.0
+    lr_schedule: constant
+    sequence_training: true
+    chunk_outputs: 128
+    grad_clip: 1.0
+  lstm: {}
+  tcn: {}
+  transformer: {}
+  grid:
+    enabled: false
+    epochs: 1
+    lstm: {hidden_size: [4, 8]}
+    tcn: {channels: [4, 8]}
+    transformer: {d_model: [8]}
 
 # Stage 1 calibration on the first walking trial (gaittools.stage1).
 stage1:
@@ -273,3 +302,8 @@ personalize:
   pitch:
     min_correlation: 0.8
     time_constant_s: 1.0
+
+# Zero-shot baseline on the stroke cohort (gaittools.baseline).
+baseline:
+  output: metrics/baseline.json
+

@@ -13,6 +13,7 @@ from gaittools.align import (
     AlignmentError,
     FunctionalBasis,
     _basis_from_vectors,
+    _pitch_corrected_gravity,
     _pitch_rate,
     apply_alignment,
     participant_rotations,
@@ -28,7 +29,8 @@ ALIGN_PARAMS = {
     "nominal_flexion_axis": {"nonan": [0.0, 1.0, 0.0], "exo": [0.0, 1.0, 0.0]},
     "min_pitch_corr": 0.5,
     "on_sign_disagreement": "error",
-    "reference": {"pitch_max_deg": 5.0, "gyro_max_rad_s": 2.5, "min_samples": 20},
+    "reference": {"g_source": "pitch_corrected_cycles", "pitch_max_deg": 5.0, "gyro_max_rad_s": 2.5,
+                  "min_samples": 20},
 }
 
 
@@ -48,8 +50,8 @@ def _walk(rng, *, n=1500, side="right", cycle_s=1.1, coupling=0.0):
     if side == "left":
         w_x, w_z = -w_x, -w_z
     gyr = np.column_stack([w_x, w_y, w_z]) + rng.normal(scale=0.05, size=(n, 3))
-    # gravity in the thigh frame for a sagittal pitch (thigh tilted, x superior, z anterior)
-    acc = STANDARD_GRAVITY_M_S2 * np.column_stack([np.cos(pitch), np.zeros(n), -np.sin(pitch)])
+    # "up" seen by a thigh flexed by pitch (rotated by +pitch about +y): turned by -pitch about y
+    acc = STANDARD_GRAVITY_M_S2 * np.column_stack([np.cos(pitch), np.zeros(n), np.sin(pitch)])
     acc += rng.normal(scale=0.3, size=(n, 3))
     return pitch + rng.normal(scale=0.005, size=n), gyr, acc
 
@@ -199,7 +201,7 @@ def _table(rng, *, participant, trials, side="right", mount=np.eye(3), split="tr
     return out[["participant", "trial", "trial_index", "split", "side", "time_s", *CHANNELS, "retained"]]
 
 
-def test_reference_basis_from_quasi_static_samples_and_cohort_rotations():
+def test_reference_basis_and_cohort_rotations():
     rng = np.random.default_rng(9)
     nonan = pd.concat([_table(rng, participant=f"S00{i}", trials=2) for i in range(1, 4)]
                       + [_table(rng, participant="S009", trials=1, split="val",
@@ -207,10 +209,16 @@ def test_reference_basis_from_quasi_static_samples_and_cohort_rotations():
                       ignore_index=True)
     basis, diag = reference_basis(nonan, ALIGN_PARAMS)
     assert diag["participants"] == ["S001", "S002", "S003"]  # the val participant is not used
+    assert diag["g_source"] == "pitch_corrected_cycles"
     assert rotation_error_deg(basis, np.eye(3)) < 2.0
-    # the whole-cycle mean is tilted by the mean pitch; the quasi-static stand-in is not
-    per = diag["per_participant"]["S001"]
-    assert per["angle_g_quasi_static_vs_whole_cycles_deg"] > 1.0
+    # the uncorrected whole-cycle mean is tilted by the mean pitch (here 0.05 rad = 2.9 deg)
+    assert diag["angle_to_chosen_g_deg"]["whole_cycles"] == pytest.approx(np.degrees(0.05), abs=0.7)
+    for source in ("whole_cycles", "quasi_static"):
+        params = {**ALIGN_PARAMS, "reference": {**ALIGN_PARAMS["reference"], "g_source": source}}
+        b, d = reference_basis(nonan, params)
+        assert d["g"] == d["g_candidates_mean"][source]
+    with pytest.raises(AlignmentError, match="g_source"):
+        reference_basis(nonan, {**ALIGN_PARAMS, "reference": {**ALIGN_PARAMS["reference"], "g_source": "x"}})
 
     # one device type (nominal flexion axis = where canonical +y lands on a right-side device),
     # worn on the left by S01 (half-turn about superior, plus its own strap offset) and the right by S02
@@ -233,6 +241,19 @@ def test_reference_basis_from_quasi_static_samples_and_cohort_rotations():
     assert aligned.loc[st_rows, "acc_x"].mean() == pytest.approx(STANDARD_GRAVITY_M_S2, rel=0.01)
     with pytest.raises(KeyError, match="S02"):
         apply_alignment(exo, {"S01": rots["S01"]["R"]})
+
+
+def test_pitch_correction_recovers_the_vertical_thigh_reading():
+    rng = np.random.default_rng(14)
+    mount = Rotation.random(random_state=14).as_matrix()
+    pitch = 0.15 + 0.35 * np.sin(np.linspace(0, 40 * np.pi, 4000))  # mean flexion 8.6 deg
+    up = STANDARD_GRAVITY_M_S2 * np.column_stack([np.cos(pitch), np.zeros_like(pitch), np.sin(pitch)])
+    acc = (up + rng.normal(scale=0.5, size=up.shape)) @ mount.T
+    g = _pitch_corrected_gravity(acc=acc, pitch=pitch, p=mount[:, 1])
+    angle = np.degrees(np.arccos(np.clip(g @ mount[:, 0], -1, 1)))
+    assert angle < 0.5
+    raw = acc.mean(axis=0) / np.linalg.norm(acc.mean(axis=0))
+    assert np.degrees(np.arccos(raw @ mount[:, 0])) > 5.0
 
 
 def test_only_the_first_walking_trial_and_the_static_trial_determine_r():

@@ -115,8 +115,13 @@ def test_subsample_keeps_every_kth_end_per_trial_and_shares_storage():
     for t in np.unique(trial[ds.ends]):
         full = ds.ends[trial[ds.ends] == t]
         np.testing.assert_array_equal(sub.ends[trial[sub.ends] == t], full[::4])
+    # the offsets partition the ends
+    parts = [ds.subsample(4, k).ends for k in range(4)]
+    np.testing.assert_array_equal(np.sort(np.concatenate(parts)), ds.ends)
     with pytest.raises(WindowError, match="stride"):
         ds.subsample(0)
+    with pytest.raises(WindowError, match="offset"):
+        ds.subsample(4, 4)
 
 
 def test_chunks_own_every_valid_end_exactly_once_with_full_history():

@@ -1,0 +1,133 @@
+"""Zero-shot baseline: the pre-trained models on the stroke cohort, with and without alignment.
+
+Evaluated samples (the paper's "non-adapted baseline"): every walking trial of a participant
+except its first walking trial (the calibration trial of alignment and Stage 1; the static trial is
+never a walking trial), retained samples (steady, complete cycles) with a full 120-sample causal
+history inside the same trial. These are the same samples Stage 1 and Stage 2 are scored on.
+
+Conditions: ``without_alignment`` feeds the device signals as ingested (SI units, device frame);
+``with_alignment`` first rotates acc and gyro by the participant's R (``a_aligned = R a``) from the
+alignment stage. Pitch is a scalar angle and is fed unchanged in both.
+
+Report per architecture and condition: R², F1, HS timing error (F1 ≥ 0.5 rule, "N/I" below two
+participants), RMSE %GC group mean ± SD and the participant-wise values; and per architecture the
+participant-wise percent change of RMSE from alignment (100·(with − without)/without, mean and
+range; negative = alignment reduced the error), which is the negative of the paper's "reduction".
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from gaittools.align import apply_alignment
+from gaittools.conventions import STATIC_TRIAL, WINDOW_SAMPLES
+from gaittools.windows import WindowDataset
+
+CONDITIONS: tuple[str, ...] = ("without_alignment", "with_alignment")
+
+
+def first_walking_trials(exo: pd.DataFrame) -> dict[str, str]:
+    """Each participant's first walking trial (lowest ``trial_index`` that is not the static trial)."""
+    walking = exo[exo["trial"] != STATIC_TRIAL]
+    out = {}
+    for pid, sub in walking.groupby("participant", sort=True):
+        out[str(pid)] = str(sub.loc[sub["trial_index"] == sub["trial_index"].min(), "trial"].iloc[0])
+    missing = sorted(set(map(str, exo["participant"].unique())) - set(out))
+    if missing:
+        raise ValueError(f"exo table: participants {missing} have no walking trial")
+    return out
+
+
+def post_calibration(exo: pd.DataFrame) -> pd.DataFrame:
+    """The rows of every walking trial except each participant's first one (and not the static trial)."""
+    first = first_walking_trials(exo)
+    is_first = exo["trial"].to_numpy() == exo["participant"].map(first).to_numpy()
+    keep = (exo["trial"] != STATIC_TRIAL).to_numpy() & ~is_first
+    out = exo[keep]
+    if out.empty:
+        raise ValueError("exo table: no walking trial after the first one")
+    return out
+
+
+def zero_shot_dataset(exo: pd.DataFrame, *, rotations: Mapping[str, Any] | None = None,
+                      window: int = WINDOW_SAMPLES) -> WindowDataset:
+    """The evaluated windows of the post-calibration trials, aligned by ``rotations`` when given."""
+    frame = post_calibration(exo)
+    if rotations is not None:
+        frame = apply_alignment(frame, rotations)
+    return WindowDataset.from_frame(frame, window=window, name="exo (post-calibration)")
+
+
+def _condition_summary(summary: Mapping[str, Any]) -> dict[str, Any]:
+    per = summary["per_participant"]
+    return {
+        "rmse_pct": summary["rmse_pct"],
+        "r2": summary["r2"],
+        "f1": summary["f1"],
+        "hs_timing_error_ms": summary["hs_timing_error_ms"],
+        "n_cycles": summary["n_cycles"],
+        "n_samples": summary["n_samples"],
+        "per_participant": {p: {k: v[k] for k in ("rmse_pct", "r2", "f1", "hs_timing_error_ms", "n_cycles")}
+                            for p, v in per.items()},
+    }
+
+
+def rmse_change_from_alignment(without: Mapping[str, float], with_: Mapping[str, float]) -> dict[str, Any]:
+    """Participant-wise % change of RMSE from alignment, 100·(with − without)/without, its mean and
+    range (negative = alignment reduced the error; the paper's "reduction" is minus this)."""
+    from gaittools.metrics import percent_reduction
+
+    red = percent_reduction(pd.Series(dict(without)), pd.Series(dict(with_)))
+    return {
+        "mean_pct": -red["mean_pct"],
+        "min_pct": -red["max_pct"],
+        "max_pct": -red["min_pct"],
+        "n": red["n"],
+        "per_participant": {p: -v for p, v in red["per_participant"].items()},
+        "definition": "100*(with - without)/without per participant, then the mean; negative = lower RMSE with alignment",
+    }
+
+
+def zero_shot_report(models: Mapping[str, torch.nn.Module], exo: pd.DataFrame, rotations: Mapping[str, Any], *,
+                     metrics_params: Mapping[str, Any] | None = None, window: int = WINDOW_SAMPLES,
+                     batch_size: int = 2048) -> dict[str, Any]:
+    """The baseline table: for every model (by architecture name) and both conditions, the metrics of
+    :func:`gaittools.metrics.evaluate_predictions` on the post-calibration samples.
+
+    ``rotations`` maps participant → 3x3 R (``alignment.json``'s ``participants.<id>.R``).
+    """
+    from gaittools.pretrain import evaluate_model
+
+    data = {
+        "without_alignment": zero_shot_dataset(exo, rotations=None, window=window),
+        "with_alignment": zero_shot_dataset(exo, rotations=rotations, window=window),
+    }
+    if not np.array_equal(data["without_alignment"].ends, data["with_alignment"].ends):
+        raise AssertionError("aligned and raw datasets evaluate different samples")  # pragma: no cover
+    report: dict[str, Any] = {}
+    for arch, model in models.items():
+        entry: dict[str, Any] = {}
+        for cond, ds in data.items():
+            res = evaluate_model(model, ds, metrics_params=metrics_params, batch_size=batch_size)
+            entry[cond] = _condition_summary(res["summary"])
+        rm = {c: {p: v["rmse_pct"] for p, v in entry[c]["per_participant"].items()} for c in CONDITIONS}
+        entry["rmse_change_from_alignment"] = rmse_change_from_alignment(rm["without_alignment"], rm["with_alignment"])
+        report[arch] = entry
+    ds = data["without_alignment"]
+    report["evaluated"] = {
+        "participants": sorted(map(str, pd.unique(ds.meta["participant"]))),
+        "calibration_trials_excluded": first_walking_trials(exo),
+        "trials": {str(p): sorted(map(str, pd.unique(g["trial"])))
+                   for p, g in ds.meta.iloc[ds.ends].groupby("participant")},
+        "n_samples": len(ds),
+    }
+    return report
+
+
+__all__ = ["CONDITIONS", "first_walking_trials", "post_calibration", "rmse_change_from_alignment",
+           "zero_shot_dataset", "zero_shot_report"]

@@ -49,6 +49,7 @@ def main() -> None:
         for threads in args.threads:
             p = copy.deepcopy(params)
             p["pretrain"]["num_threads"] = threads
+            p["pretrain"].setdefault(arch, {})["num_threads"] = threads  # over any per-arch setting
             if mode == "windowed":
                 p["pretrain"].setdefault(arch, {})["sequence_training"] = False
             epochs = default_epochs if args.epochs == 0 else args.epochs

@@ -49,8 +49,8 @@ alternatives are computed as diagnostics for every participant: ``whole_cycles``
 correction: tilted by the mean pitch) and ``quasi_static`` (retained samples with
 ``|pitch| ≤ pitch_max_deg`` and ``‖ω‖ ≤ gyro_max_rad_s``: the slow stance crossing of the vertical,
 biased by the stance-phase adduction and by any pitch offset). On the default synthetic cohort the
-chosen stand-in lies 1.7° from the true superior axis of the GaitPrint sensors, against 6.5° for
-both alternatives. ``g`` and ``p`` are computed per training participant and averaged (unit vectors,
+chosen stand-in lies 1.9° from the true superior axis of the GaitPrint sensors, against 6.5°
+(whole_cycles) and 5.6° (quasi_static). ``g`` and ``p`` are computed per training participant and averaged (unit vectors,
 renormalized) over the training participants; the per-participant spread is recorded.
 
 What alignment cannot undo

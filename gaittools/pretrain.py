@@ -38,7 +38,7 @@ from gaittools.losses import phase_loss, rate_loss, task_loss
 from gaittools.windows import WindowDataset, channel_stats, stats_tensors
 
 TRAIN_KEYS: tuple[str, ...] = ("lr", "epochs", "batch_size", "train_stride", "weight_decay", "lr_schedule",
-                               "sequence_training", "chunk_outputs", "grad_clip")
+                               "sequence_training", "chunk_outputs", "grad_clip", "num_threads")
 """Per-architecture training parameters (``pretrain.train`` defaults, overridden by ``pretrain.<arch>``)."""
 LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")
 
@@ -308,8 +308,9 @@ def make_trainer(params: Mapping[str, Any], arch: str, model_config: Mapping[str
     tp = train_params(params, arch)
     if epochs is not None:
         tp["epochs"] = epochs
+    num_threads = int(tp.pop("num_threads", pre.get("num_threads", 1)))  # pretrain.<arch> may override
     return Pretrainer(arch=arch, model_config=model_config, val_stride=int(pre.get("val_stride", 1)),
-                      seed=int(params["seed"]), num_threads=int(pre.get("num_threads", 1)),
+                      seed=int(params["seed"]), num_threads=num_threads,
                       progress=bool(pre.get("progress", True)) if progress is None else progress, **tp)
 
 

@@ -110,3 +110,37 @@ stages:
     metrics:
       - ${baseline.output}:
           cache: false
+
+  personalize:
+    matrix:
+      arch: ${pretrain.archs}
+    cmd: python stages/personalize.py ${item.arch}
+    deps:
+      - stages/personalize.py
+      - gaittools/cohort.py
+      - gaittools/personalize.py
+      - gaittools/stage1.py
+      - gaittools/stage2.py
+      - gaittools/lora.py
+      - gaittools/pitch.py
+      - gaittools/metrics
+      - ${data.interim_exo}
+      - ${align.output}
+      - ${pretrain.models_dir}/${item.arch}.pt
+    params:
+      - seed
+      - windows
+      - metrics
+      - stage1
+      - stage2
+      - personalize
+    outs:
+      - data/runs/personalize/${item.arch}
+    metrics:
+      - metrics/personalize/${item.arch}.json:
+          cache: false
+    plots:
+      - metrics/plots/personalize_${item.arch}_cycles.csv:
+          cache: false
+          x: replay_index
+          y: rmse_pct

@@ -97,6 +97,9 @@ stages:
       - stages/baseline.py
       - gaittools/baseline.py
       - gaittools/align.py
+      - gaittools/pretrain.py
+      - gaittools/windows.py
+      - gaittools/models
       - gaittools/metrics
       - ${data.interim_exo}
       - ${align.output}

@@ -60,9 +60,8 @@ def personalize_cohort(exo: pd.DataFrame, pretrained: nn.Module, rotations: Mapp
         rows.append({"participant": pid, **{f"rmse_pct_{k}": s[k]["rmse_pct"] for k in STAGES},
                      **{f"f1_{k}": s[k]["f1"] for k in STAGES},
                      "updates": int(run.stage2_.update_count_), "cycles": int(len(run.cycles_)),
-                     "l_ref": float(run.l_ref_), "pitch_source": run.pitch_["source"],
-                     "stage1_train_s": float(run.timings_["stage1_train_s"]),
-                     "update_ms_mean": run.timings_["update_ms_mean"]})
+                     "l_ref": float(run.l_ref_), "pitch_source": run.pitch_["source"]})
+        # wall-clock figures stay in the run folders (report.json), out of the DVC metrics
     table = pd.DataFrame(rows)
     all_samples = pd.concat(samples, ignore_index=True)
     summary: dict[str, Any] = {"participants": pids, "stages": {}}

@@ -404,7 +404,13 @@ def checkpoint_meta(result: Mapping[str, Any], params: Mapping[str, Any]) -> dic
         "seed": int(params["seed"]),
         "test": {k: rep["test"][k] for k in ("rmse_pct", "r2", "f1", "hs_timing_error_ms")},
         "history": tr.history_.to_dict(orient="records"),
+        "timing": {k: rep[k] for k in TIMING_KEYS if k in rep},
     }
+
+
+TIMING_KEYS: tuple[str, ...] = ("train_time_s", "train_windows_per_s", "test_eval_time_s")
+"""Wall-clock figures of a run: kept in the checkpoint's meta, never in the DVC metrics (which must
+be identical run after run for the same params and seed)."""
 
 
 def write_pretrain_outputs(result: Mapping[str, Any], params: Mapping[str, Any], arch: str) -> dict[str, Path]:
@@ -417,8 +423,9 @@ def write_pretrain_outputs(result: Mapping[str, Any], params: Mapping[str, Any],
              "plot": Path(pre["plots_dir"]) / f"pretrain_{arch}.csv"}
     model = result["trainer"].model_
     save_checkpoint(paths["model"], model, arch=arch, config=model.config, meta=checkpoint_meta(result, params))
-    write_json(paths["metrics"], result["report"])
-    write_text(paths["plot"], result["trainer"].history_.to_csv(index=False, float_format="%.6g"))
+    write_json(paths["metrics"], {k: v for k, v in result["report"].items() if k not in TIMING_KEYS})
+    history = result["trainer"].history_.drop(columns=["epoch_time_s"], errors="ignore")
+    write_text(paths["plot"], history.to_csv(index=False, float_format="%.6g"))
     return paths
 
 

@@ -53,7 +53,6 @@ from gaittools.pitch import DEFAULT_MIN_CORRELATION, DEFAULT_TIME_CONSTANT_S, tr
 from gaittools.stage1 import Stage1Calibration, calibration_dataset, first_walking_trial, stage1_from_params
 from gaittools.stage2 import (
     STAGES,
-    Stage2Replay,
     evaluation_dataset,
     predict_dataset,
     replay_samples,

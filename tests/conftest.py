@@ -32,6 +32,17 @@ def _seed_everything():
         pass
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _single_threaded_torch():
+    """One torch thread for the whole suite: reproducible figures, no oversubscription of the cores."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def tiny_params() -> dict:
     return load_params(TESTS_DIR / "params_tiny.yaml")

@@ -16,7 +16,6 @@ from gaittools.stage2 import STAGES
 
 @pytest.fixture(scope="module")
 def tiny_setup(tiny_interim, tiny_params):
-    torch.set_num_threads(1)
     nonan, exo = tiny_interim["nonan"], tiny_interim["exo"]
     basis, _ = reference_basis(nonan, tiny_params["align"])
     rotations = {p: e["R"] for p, e in participant_rotations(exo, basis, tiny_params["align"]).items()}

@@ -43,15 +43,6 @@ def _rot(deg_x: float, deg_y: float, deg_z: float) -> np.ndarray:
 MOUNT = _rot(20.0, -10.0, 95.0)  # device = MOUNT @ canonical, so R = MOUNT.T aligns it
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Single-threaded torch in this module (the machine's cores are shared); restored after."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def canonical() -> pd.DataFrame:
     return participant_frame(n_trials=4, n_cycles=6, seed=2)

@@ -35,15 +35,6 @@ from gaittools.windows import WindowDataset, channel_stats, stats_tensors
 ARCHS = sorted(MODELS)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Single-threaded torch in this module (the machine's cores are shared); restored after."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 # --- synthetic participant -----------------------------------------------------------------------
 def _walk(rng: np.random.Generator, *, n_cycles: int, mean_s: float, amp: float, lead_s: float = 0.6
           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

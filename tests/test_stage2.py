@@ -36,15 +36,6 @@ from test_stage1 import participant_frame, tiny_model
 ARCHS = sorted(MODELS)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Single-threaded torch in this module (the machine's cores are shared); restored after."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def frame() -> pd.DataFrame:
     return participant_frame(n_trials=4, n_cycles=6, seed=1)

@@ -52,3 +52,22 @@ def write_parquet(path: str | Path, frame: Any) -> None:
 def write_text(path: str | Path, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+def save_torch(path: str | Path, obj: Any) -> None:
+    """``torch.save`` atomically and byte-reproducibly.
+
+    torch.save names the zip archive's records after the file it writes to; saving to the random
+    temporary name would make two identical checkpoints differ byte for byte (and DVC would see a
+    change). Serialize to memory under the final name, then write the bytes atomically.
+    """
+    import io
+
+    import torch
+
+    final = Path(path)
+    buf = io.BytesIO()
+    buf.name = final.name  # the record prefix torch.save derives from the target's name
+    torch.save(obj, buf)
+    with atomic_path(final) as tmp:
+        tmp.write_bytes(buf.getvalue())

@@ -403,14 +403,13 @@ def checkpoint_meta(result: Mapping[str, Any], params: Mapping[str, Any]) -> dic
         "train": rep["train"],
         "seed": int(params["seed"]),
         "test": {k: rep["test"][k] for k in ("rmse_pct", "r2", "f1", "hs_timing_error_ms")},
-        "history": tr.history_.to_dict(orient="records"),
-        "timing": {k: rep[k] for k in TIMING_KEYS if k in rep},
+        "history": tr.history_.drop(columns=["epoch_time_s"], errors="ignore").to_dict(orient="records"),
     }
 
 
 TIMING_KEYS: tuple[str, ...] = ("train_time_s", "train_windows_per_s", "test_eval_time_s")
-"""Wall-clock figures of a run: kept in the checkpoint's meta, never in the DVC metrics (which must
-be identical run after run for the same params and seed)."""
+"""Wall-clock figures of a run: printed by the stage, kept out of the checkpoint and the DVC metrics,
+which must be byte-identical run after run for the same params and seed (so DVC sees no change)."""
 
 
 def write_pretrain_outputs(result: Mapping[str, Any], params: Mapping[str, Any], arch: str) -> dict[str, Path]:

@@ -40,7 +40,7 @@ import pandas as pd
 import torch
 from torch import nn
 
-from gaittools._atomic import atomic_path, write_json, write_parquet
+from gaittools._atomic import save_torch, write_json, write_parquet
 from gaittools.conventions import PREDICTION_COLUMNS, STATIC_TRIAL, TARGETS, WINDOW_SAMPLES, decode_phase
 from gaittools.lora import inject_lora, lora_parameters, lora_state_dict, trainable_share
 from gaittools.losses import phase_loss, task_loss
@@ -462,8 +462,7 @@ def save_adapters(path: str | Path, replay: Stage2Replay, *, meta: Mapping[str, 
                "serving_state_dict": dict(replay.serving_adapters_),
                "meta": _check_plain({**dict(meta or {}), "config": replay.config(), "l_ref": replay.l_ref_,
                                      "update_count": replay.update_count_}, where="meta")}
-    with atomic_path(Path(path)) as tmp:
-        torch.save(payload, tmp)
+    save_torch(path, payload)
 
 
 def load_adapters(path: str | Path, model: nn.Module, *, state: str = "state_dict") -> tuple[nn.Module, dict]:

@@ -57,3 +57,16 @@ def test_both_params_files_have_the_same_sections(tiny_params):
     full = load_params(Path(__file__).parent.parent / "params.yaml")
     assert set(full) == set(tiny_params)
     assert raw_dirs(full)["nonan"].as_posix() == full["data"]["synthetic"]["nonan"]
+
+
+def test_save_torch_is_byte_reproducible_and_atomic(tmp_path):
+    import torch
+
+    obj = {"w": torch.arange(6.0).reshape(2, 3), "meta": {"a": 1}}
+    _atomic.save_torch(tmp_path / "m.pt", obj)
+    first = (tmp_path / "m.pt").read_bytes()
+    _atomic.save_torch(tmp_path / "m.pt", obj)
+    assert (tmp_path / "m.pt").read_bytes() == first  # DVC sees no change for identical content
+    back = torch.load(tmp_path / "m.pt", weights_only=True)
+    assert torch.equal(back["w"], obj["w"]) and back["meta"] == {"a": 1}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.pt"]

@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from gaittools._atomic import atomic_path
+from gaittools._atomic import save_torch
 from gaittools.lora import inject_lora, lora_modules
 from gaittools.models import MODELS, build_model
 
@@ -81,8 +81,7 @@ def save_checkpoint(path: str | Path, model: nn.Module, *, arch: str, config: di
     _check_state(path, rebuilt, state)
     payload = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "arch": arch,
                "config": config, "state_dict": state, "lora": lora, "meta": meta}
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    save_torch(path, payload)
 
 
 def _rebuild(path: Path, arch: str, config: dict[str, Any], lora: dict[str, Any] | None) -> nn.Module:

@@ -3,7 +3,7 @@
     python -m gaittools.simulate.report [--params params.yaml] [--from-raw] [--excerpt DIR]
 
 Without ``--from-raw`` the cohort of the params file's ``simulate:`` section is simulated into a
-temporary directory; with it, the files under the params' ``data.raw_*`` / ``data.truth`` paths are
+temporary directory; with it, the simulate stage's output under ``data.synthetic.*`` is
 read. Every figure is computed from the raw files as a reader sees them (plus the truth), and the
 target range of issue 2 is printed beside it.
 """
@@ -278,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--params", default="params.yaml")
-    ap.add_argument("--from-raw", action="store_true", help="read data.raw_* instead of simulating")
+    ap.add_argument("--from-raw", action="store_true", help="read the simulate stage's output (data.synthetic.*) instead of simulating")
     ap.add_argument("--excerpt", default=str(DEFAULT_EXCERPT))
     args = ap.parse_args(argv)
     params = load_params(args.params)
@@ -287,8 +287,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"(real excerpt not found at {args.excerpt}: no comparison with it)", file=sys.stderr)
     with tempfile.TemporaryDirectory() as tmp:
         if args.from_raw:
-            d = params["data"]
-            paths = {"raw_nonan": Path(d["raw_nonan"]), "raw_exo": Path(d["raw_exo"]), "truth": Path(d["truth"])}
+            d = params["data"]["synthetic"]
+            paths = {"raw_nonan": Path(d["nonan"]), "raw_exo": Path(d["exo"]), "truth": Path(d["truth"])}
         else:
             paths = {"raw_nonan": Path(tmp) / "nonan", "raw_exo": Path(tmp) / "exo", "truth": Path(tmp) / "truth"}
             summary = simulate_cohort(params["simulate"], seed=params["seed"], **paths)

@@ -147,3 +147,16 @@ stages:
           cache: false
           x: replay_index
           y: rmse_pct
+
+  visualize:
+    cmd: python stages/visualize.py
+    deps:
+      - stages/visualize.py
+      - gaittools/viz.py
+      - ${data.interim_exo}
+      - ${align.output}
+      - data/runs/personalize/${viz.arch}
+    params:
+      - viz
+    outs:
+      - data/viz

@@ -310,3 +310,7 @@ personalize:
 baseline:
   output: metrics/baseline.json
 
+
+# Rerun recordings (gaittools.viz): `rerun data/viz/S01.rrd`.
+viz:
+  arch: transformer            # whose replay logs are recorded

@@ -307,3 +307,7 @@ personalize:
 baseline:
   output: metrics/baseline.json
 
+
+# Rerun recordings (gaittools.viz).
+viz:
+  arch: tcn

@@ -126,7 +126,12 @@ stages:
       - gaittools/stage2.py
       - gaittools/lora.py
       - gaittools/pitch.py
+      - gaittools/align.py
+      - gaittools/windows.py
+      - gaittools/losses.py
+      - gaittools/models
       - gaittools/metrics
+      - gaittools/conventions.py
       - ${data.interim_exo}
       - ${align.output}
       - ${pretrain.models_dir}/${item.arch}.pt

@@ -47,9 +47,9 @@ from torch import nn
 
 from gaittools._atomic import write_json, write_text
 from gaittools.align import participant_rotations, rotate_channels
-from gaittools.conventions import ACC_CHANNELS, GYR_CHANNELS, PITCH_CHANNEL, SAGITTAL_GYR_CHANNEL, STATIC_TRIAL
+from gaittools.conventions import ACC_CHANNELS, GYR_CHANNELS, PITCH_CHANNEL, STATIC_TRIAL
 from gaittools.models.checkpoint import load_checkpoint, save_checkpoint
-from gaittools.pitch import DEFAULT_MIN_CORRELATION, DEFAULT_TIME_CONSTANT_S, trustworthy_pitch
+from gaittools.pitch import DEFAULT_MIN_CORRELATION, DEFAULT_TIME_CONSTANT_S, complementary_pitch, trustworthy_pitch
 from gaittools.stage1 import Stage1Calibration, calibration_dataset, first_walking_trial, stage1_from_params
 from gaittools.stage2 import (
     STAGES,
@@ -82,10 +82,12 @@ def prepare_participant(frame: pd.DataFrame, *, rotation: Any, min_correlation: 
     """Align one participant's interim table and give it a trustworthy pitch.
 
     ``rotation`` (3x3) is applied to acc and gyr (``a_aligned = R a``). Then, in the aligned frame:
-    the logged pitch is kept when every walking trial has a finite pitch and the calibration
-    (first walking) trial's pitch passes :func:`gaittools.pitch.pitch_consistency` against
-    ``gyr_y`` (r >= ``min_correlation``); otherwise every trial's pitch is the causal
-    complementary-filter pitch of that trial (``time_constant_s``), one source per participant.
+    the logged pitch is kept when the calibration (first walking) trial has a finite pitch that
+    passes :func:`gaittools.pitch.pitch_consistency` against ``gyr_y`` (r >= ``min_correlation``);
+    otherwise every trial's pitch is the causal complementary-filter pitch of that trial
+    (``time_constant_s``). The decision uses the calibration trial only (no look-ahead); a later
+    trial logged without a finite pitch gets the complementary pitch for that trial alone, listed
+    in the report's ``complementary_trials``.
     Returns (the new table, the pitch report with ``source``, ``reason``, ``correlation``).
     """
     missing = [c for c in (*ACC_CHANNELS, *GYR_CHANNELS, PITCH_CHANNEL, "trial", "trial_index")
@@ -94,31 +96,31 @@ def prepare_participant(frame: pd.DataFrame, *, rotation: Any, min_correlation: 
         raise PersonalizeError(f"{name}: missing columns {missing} (docs/formats.md section 4)")
     out = rotate_channels(frame, np.asarray(rotation, dtype=np.float64))
     calib, _ = first_walking_trial(out, name=name)
-    trials = list(pd.unique(out["trial"]))
-    walking = [t for t in trials if t != STATIC_TRIAL]
     pitch = out[PITCH_CHANNEL].to_numpy(dtype=np.float64)
     trial_col = out["trial"].to_numpy()
-    lacking = [str(t) for t in walking if not np.all(np.isfinite(pitch[trial_col == t]))]
     sel_c = trial_col == calib
-    ref = (pitch[sel_c], out.loc[sel_c, SAGITTAL_GYR_CHANNEL].to_numpy(dtype=np.float64))
+    # The decision is made once, on the calibration trial (all an online system has seen then):
+    # a later trial cannot change how earlier ones were calibrated.
+    calib_logged = pitch[sel_c] if np.all(np.isfinite(pitch[sel_c])) else None
+    acc_c = out.loc[sel_c, list(ACC_CHANNELS)].to_numpy(dtype=np.float64)
+    gyr_c = out.loc[sel_c, list(GYR_CHANNELS)].to_numpy(dtype=np.float64)
+    _, report = trustworthy_pitch(acc_c, gyr_c, calib_logged, time_constant_s=float(time_constant_s),
+                                  min_correlation=float(min_correlation))
+    if calib_logged is None:
+        report = {**report, "reason": f"no (finite) pitch in the log of the calibration trial {calib}"}
+    use_logged = report["source"] == "logged"
     new_pitch = pitch.copy()
-    report: dict[str, Any] | None = None
-    for t in trials:
+    fallback: list[str] = []
+    for t in pd.unique(out["trial"]):
         sel = trial_col == t
+        if use_logged and np.all(np.isfinite(pitch[sel])):
+            continue
+        if use_logged and t != STATIC_TRIAL:
+            fallback.append(str(t))  # a later trial logged without pitch: computed for that trial only
         acc = out.loc[sel, list(ACC_CHANNELS)].to_numpy(dtype=np.float64)
         gyr = out.loc[sel, list(GYR_CHANNELS)].to_numpy(dtype=np.float64)
-        logged = None if lacking else pitch[sel]
-        p, rep = trustworthy_pitch(acc, gyr, logged, time_constant_s=float(time_constant_s),
-                                   min_correlation=float(min_correlation), reference=None if lacking else ref)
-        new_pitch[sel] = p
-        if report is None or t == calib:
-            report = rep
-    assert report is not None
-    if lacking:
-        report = {"source": "complementary",
-                  "reason": f"no (finite) pitch in the log of trial(s) {lacking}",
-                  "correlation": None}
-    report = {**report, "checked_on": calib if not lacking else None,
+        new_pitch[sel] = complementary_pitch(acc, gyr, time_constant_s=float(time_constant_s))
+    report = {**report, "checked_on": calib, "complementary_trials": fallback,
               "min_correlation": float(min_correlation), "time_constant_s": float(time_constant_s)}
     out[PITCH_CHANNEL] = new_pitch.astype(frame[PITCH_CHANNEL].dtype, copy=False)
     return out, report
@@ -373,12 +375,19 @@ def stage1_candidates(pretrained: nn.Module, frame: pd.DataFrame, *, stage1: Map
     return pd.DataFrame(rows), snaps
 
 
-def select_stage1(candidates: pd.DataFrame) -> dict[str, Any]:
+def select_stage1(candidates: pd.DataFrame, *, exclude: str | None = None) -> dict[str, Any]:
     """The paper's Stage 1 LOSO choice from the candidate rows of the training-side participants:
     the lowest mean (over participants) ``rmse_pct``, the lower epoch count on a tie. Returns the
     chosen (method, lr, lwf_lambda, epochs) and its mean RMSE; every configuration must have been
-    scored on the same participants."""
+    scored on the same participants. The paper selects per Stage 1 objective (LwF and FT each get
+    their own choice), so the rows must hold one ``method``; ``exclude`` names the held-out
+    participant, which must not be among them."""
+    methods = sorted(map(str, pd.unique(candidates["method"])))
+    if len(methods) != 1:
+        raise PersonalizeError(f"select_stage1: candidates of several methods {methods}; select each "
+                               f"method separately (the paper's ablation)")
     keys = ["method", "lr", "lwf_lambda", "epochs"]
+    _check_held_out(candidates, exclude, "select_stage1")
     c = candidates.assign(lwf_lambda=candidates["lwf_lambda"].astype(object).where(
         candidates["lwf_lambda"].notna(), None))
     g = c.groupby(keys, dropna=False, sort=False).agg(rmse_pct=("rmse_pct", "mean"),
@@ -392,17 +401,31 @@ def select_stage1(candidates: pd.DataFrame) -> dict[str, Any]:
             "epochs": int(best["epochs"]), "rmse_pct": float(best["rmse_pct"]), "n_participants": int(best["n"])}
 
 
-def select_stage2(candidates: pd.DataFrame, *, keys: Sequence[str] = ("lr", "r", "alpha", "gamma")) -> dict[str, Any]:
+def _check_held_out(candidates: pd.DataFrame, exclude: str | None, where: str) -> None:
+    if exclude is not None and (candidates["participant"].astype(str) == str(exclude)).any():
+        raise PersonalizeError(f"{where}: the held-out participant {exclude} is among the candidate rows; "
+                               f"LOSO selection must never see it")
+
+
+def select_stage2(candidates: pd.DataFrame, *, keys: Sequence[str] = ("lr", "r", "alpha", "gamma"),
+                  exclude: str | None = None) -> dict[str, Any]:
     """The paper's Stage 2 LOSO choice: the lowest mean prequential ``rmse_pct`` over the
     training-side participants, the lower mean ``update_count`` on a tie. ``candidates`` has one row
-    per (participant, configuration) with columns ``keys``, ``rmse_pct`` and ``update_count``."""
-    g = candidates.groupby(list(keys), sort=False).agg(
+    per (participant, configuration) with columns ``keys``, ``rmse_pct`` and ``update_count``; a key
+    that does not apply to a policy (``gamma`` outside the conditional policy) may be None/NaN.
+    ``exclude`` names the held-out participant, which must not be among the rows."""
+    _check_held_out(candidates, exclude, "select_stage2")
+    g = candidates.groupby(list(keys), dropna=False, sort=False).agg(
         rmse_pct=("rmse_pct", "mean"), update_count=("update_count", "mean"),
         n=("participant", "nunique")).reset_index()
     if g["n"].nunique() != 1:
         raise PersonalizeError("select_stage2: configurations were scored on different participants")
     best = g.sort_values(["rmse_pct", "update_count"], kind="mergesort").iloc[0]
-    return {**{k: best[k].item() if hasattr(best[k], "item") else best[k] for k in keys},
+    def plain(v: Any) -> Any:
+        v = v.item() if hasattr(v, "item") else v
+        return None if isinstance(v, float) and np.isnan(v) else v
+
+    return {**{k: plain(best[k]) for k in keys},
             "rmse_pct": float(best["rmse_pct"]), "update_count": float(best["update_count"]),
             "n_participants": int(best["n"])}
 

@@ -208,3 +208,26 @@ def test_real_excerpt_left_side(excerpt_dir):
     assert trial.columns == {"pitch": ("thigh_pitch_lt_deg",), "contact": ("contact_lt",)}
     _, hs = heel_strikes_from_contact(contact=trial.contact, time_s=trial.time_s)
     assert abs(np.diff(hs).mean() - EXCERPT_STRIDES_S["healthy_old"]) < 0.02
+
+
+def test_csv_cut_inside_the_last_number(tmp_path, walk):
+    """A cut that leaves the field count intact (``…,1000`` written as ``…,10``) is caught too."""
+    path = write_gaitprint_trial(tmp_path / NAME, walk)
+    text = path.read_text()
+    path.write_text(text.rstrip("\n")[:-2])
+    with pytest.raises(DataFormatError, match="does not end with a newline") as err:
+        read_gaitprint_trial(path)
+    assert str(path) in str(err.value)
+
+
+def test_non_numeric_cell_names_its_column(tmp_path, walk):
+    path = write_gaitprint_trial(tmp_path / NAME, walk)
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    col = next(i for i, name in enumerate(header) if name.startswith("Thigh pitch RT"))
+    row = lines[5].split(",")
+    row[col] = "abc"
+    lines[5] = ",".join(row)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataFormatError, match=r"non-numeric value in column 'Thigh pitch RT \(deg\)'"):
+        read_gaitprint_trial(path)

@@ -167,7 +167,7 @@ def test_lora_targets_are_linears_outside_the_prefix(arch, n_layers):
 def test_transformer_paper_targets_and_prefix_shape():
     model = build_model("transformer", d_model=16, n_heads=2, n_layers=3, d_ff=24, patch=4)
     assert model.lora_targets() == [f"layers.{i}.{n}" for i in range(3)
-                                    for n in ("attn.out_proj", "ff.linear1", "ff.linear2")]
+                                    for n in ("attn.out_proj", "ff.linear2")]  # the output projections
     assert model.frozen_prefix(_windows(2)).shape == (2, WINDOW_SAMPLES // 4, 32)
     one = build_model("transformer", d_model=16, n_heads=2, n_layers=1, d_ff=24, patch=4)
     assert one.frozen_prefix(_windows(2)).shape == (2, 1, 32)   # last token only

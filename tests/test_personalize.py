@@ -63,6 +63,17 @@ def test_alignment_applied_and_logged_pitch_kept(canonical, mounted):
     np.testing.assert_array_equal(out["fsr"], mounted["fsr"])  # only acc/gyr/pitch are touched
 
 
+def test_pitch_decision_looks_at_the_calibration_trial_only(mounted):
+    """A later trial logged without pitch does not change how the calibration trial is treated."""
+    later = mounted.copy()
+    later.loc[later["trial"] == "PD_T3", "pitch"] = np.nan
+    out, rep = prepare_participant(later, rotation=MOUNT.T)
+    assert rep["source"] == "logged" and rep["complementary_trials"] == ["PD_T3"]
+    keep = later["trial"] != "PD_T3"
+    np.testing.assert_array_equal(out.loc[keep, "pitch"], mounted.loc[keep, "pitch"])
+    assert np.isfinite(out.loc[~keep, "pitch"]).all()
+
+
 def test_missing_pitch_is_computed_causally_and_reported(canonical):
     no_pitch = participant_frame(n_trials=4, n_cycles=6, seed=2, with_pitch=False)
     out, rep = prepare_participant(no_pitch, rotation=np.eye(3))
@@ -268,9 +279,16 @@ def test_stage1_candidates_score_every_snapshot_of_one_run_per_cell(tiny_params,
     assert row["rmse_pct"] == pytest.approx(fitted.summary_["stage1"]["rmse_pct"], rel=1e-6)
     assert row["l_ref"] == pytest.approx(fitted.l_ref_)
     two = pd.concat([rows, rows.assign(participant="S02", rmse_pct=rows["rmse_pct"] + 1)])
-    choice = select_stage1(two)
-    best = rows.groupby(["method", "lr", "epochs"], dropna=False)["rmse_pct"].mean().min() + 0.5
-    assert choice["rmse_pct"] == pytest.approx(best) and choice["n_participants"] == 2
+    for method in ("lwf", "ft"):  # the paper selects per Stage 1 objective
+        mine = two[two["method"] == method]
+        choice = select_stage1(mine, exclude="S03")
+        best = rows[rows["method"] == method].groupby(["lr", "epochs"])["rmse_pct"].mean().min() + 0.5
+        assert choice["method"] == method
+        assert choice["rmse_pct"] == pytest.approx(best) and choice["n_participants"] == 2
+    with pytest.raises(PersonalizeError, match="several methods"):
+        select_stage1(two)
+    with pytest.raises(PersonalizeError, match="held-out participant S02"):
+        select_stage1(two[two["method"] == "lwf"], exclude="S02")
 
 
 def test_selection_tie_breaks():
@@ -284,3 +302,9 @@ def test_selection_tie_breaks():
     assert select_stage2(c2)["gamma"] == 2  # equal mean RMSE, fewer updates
     with pytest.raises(PersonalizeError, match="different participants"):
         select_stage2(c2.iloc[:3])
+    # gamma does not apply to the every-cycle policy: its rows carry None and are still compared
+    c3 = c2.assign(gamma=None, lr=[1e-4, 2e-4, 1e-4, 2e-4])
+    choice = select_stage2(c3, exclude="S05")
+    assert choice["lr"] == 2e-4 and choice["gamma"] is None and choice["n_participants"] == 2
+    with pytest.raises(PersonalizeError, match="held-out participant S01"):
+        select_stage2(c3, exclude="S01")

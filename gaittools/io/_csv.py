@@ -7,6 +7,7 @@ line, what was expected and what was found. Line numbers are 1-based file lines 
 from __future__ import annotations
 
 import csv
+import re
 from collections import Counter
 from pathlib import Path
 
@@ -33,6 +34,21 @@ def read_header(path: Path) -> list[str]:
     return names
 
 
+def _check_final_newline(path: Path) -> None:
+    """A complete CSV ends with a newline; one that does not was cut while being written."""
+    with path.open("rb") as fh:
+        fh.seek(0, 2)
+        size = fh.tell()
+        if size == 0:
+            return
+        fh.seek(max(size - 256, 0))
+        tail = fh.read()
+    if not tail.endswith(b"\n"):
+        last = tail.splitlines()[-1].decode("utf-8", "replace") if tail.splitlines() else ""
+        raise DataFormatError(path, f"file does not end with a newline: the last row {last!r} may be cut "
+                                    "mid-row (a complete export ends every row with a newline)")
+
+
 def _first_bad_line(path: Path, n_fields: int) -> tuple[int, int] | None:
     """(line number, field count) of the first data line whose field count is not ``n_fields``."""
     with path.open(newline="", encoding="utf-8-sig") as fh:
@@ -45,13 +61,15 @@ def _first_bad_line(path: Path, n_fields: int) -> tuple[int, int] | None:
 def read_numeric_columns(path: Path, header: list[str], names: list[str]) -> dict[str, np.ndarray]:
     """Read the named columns as float64 arrays (empty cells and ``NaN`` → NaN), with pyarrow.
 
-    A row with the wrong number of fields (a file cut mid-row) or a non-numeric cell is an error
-    naming the line or the column.
+    A row with the wrong number of fields (a file cut mid-row), a file that does not end with a
+    newline (its last row may be cut inside a number: ``…,1000`` written as ``…,10``), an unknown
+    column or a non-numeric cell is an error naming the line or the column.
     """
     try:
         table = pacsv.read_csv(
             path,
-            read_options=pacsv.ReadOptions(use_threads=False, encoding="utf8"),
+            read_options=pacsv.ReadOptions(use_threads=False, encoding="utf8", column_names=list(header),
+                                           skip_rows=1),
             parse_options=pacsv.ParseOptions(newlines_in_values=False),
             convert_options=pacsv.ConvertOptions(
                 include_columns=list(names),
@@ -59,6 +77,8 @@ def read_numeric_columns(path: Path, header: list[str], names: list[str]) -> dic
                 strings_can_be_null=True,
             ),
         )
+    except pa.ArrowKeyError as exc:
+        raise DataFormatError(path, f"column not found by the CSV parser: {exc}") from None
     except pa.ArrowInvalid as exc:
         msg = str(exc)
         if "Expected" in msg and "columns" in msg:
@@ -68,8 +88,11 @@ def read_numeric_columns(path: Path, header: list[str], names: list[str]) -> dic
                 path, f"malformed CSV (cut mid-row?): {where}, expected {len(header)} like the header"
             ) from None
         if "conversion error" in msg:
-            raise DataFormatError(path, f"non-numeric value: {msg}") from None
+            m = re.search(r"column #(\d+)", msg)
+            col = f"column {header[int(m.group(1))]!r}: " if m and int(m.group(1)) < len(header) else ""
+            raise DataFormatError(path, f"non-numeric value in {col}{msg}") from None
         raise DataFormatError(path, f"cannot parse CSV: {msg}") from None
+    _check_final_newline(path)  # the rows all parsed, but the last may still be cut inside a number
     if table.num_rows == 0:
         raise DataFormatError(path, "no data rows after the header")
     return {n: table.column(n).to_numpy(zero_copy_only=False).astype(np.float64, copy=False) for n in names}

@@ -111,8 +111,9 @@ class TransformerModel(GaitModel):
     dropout : dropout on attention weights, sublayer outputs and the embedding.
     window : input length in samples.
 
-    LoRA targets (the paper): every layer's ``attn.out_proj`` and the feed-forward linears
-    ``ff.linear1``, ``ff.linear2``. Split for Stage 2: ``frozen_prefix`` = everything up to the
+    LoRA targets (the paper: "the output projections of self-attention and feed-forward modules"):
+    every layer's ``attn.out_proj`` and feed-forward output projection ``ff.linear2`` (the
+    expansion ``ff.linear1`` is not an output projection and stays frozen). Split for Stage 2: ``frozen_prefix`` = everything up to the
     first layer's ``attn.out_proj``, returned as one tensor ``cat([context, residual], -1)`` of
     shape (batch, tokens, 2·d_model) — (batch, 1, 2·d_model) for a one-layer model, whose only
     layer is also the last and needs the last token only; ``adapted_suffix`` = the rest.
@@ -156,8 +157,7 @@ class TransformerModel(GaitModel):
 
     def lora_targets(self) -> list[str]:
         return [name for i in range(len(self.layers))
-                for name in (f"layers.{i}.attn.out_proj", f"layers.{i}.ff.linear1",
-                             f"layers.{i}.ff.linear2")]
+                for name in (f"layers.{i}.attn.out_proj", f"layers.{i}.ff.linear2")]
 
     def _embed(self, x: torch.Tensor) -> torch.Tensor:
         """(batch, window, 7) → (batch, tokens, d_model) with positional encoding."""

@@ -55,6 +55,7 @@ stages:
     deps:
       - stages/align.py
       - gaittools/align.py
+      - gaittools/conventions.py
       - ${data.interim_nonan}
       - ${data.interim_exo}
     params:
@@ -73,6 +74,7 @@ stages:
       - gaittools/losses.py
       - gaittools/models
       - gaittools/metrics
+      - gaittools/conventions.py
       - ${data.interim_nonan}
     params:
       - seed
@@ -158,6 +160,9 @@ stages:
     deps:
       - stages/visualize.py
       - gaittools/viz.py
+      - gaittools/align.py
+      - gaittools/metrics
+      - gaittools/conventions.py
       - ${data.interim_exo}
       - ${align.output}
       - data/runs/personalize/${viz.arch}

@@ -333,8 +333,7 @@ def grid_search(params: Mapping[str, Any], arch: str, data: Mapping[str, WindowD
     for cfg in grid_configs(base, grid.get(arch, {})):
         tr = make_trainer(params, arch, cfg, epochs=int(grid["epochs"]), progress=False).fit(data["train"], data["val"])
         rows.append({"config": cfg, "val_phase_loss": tr.best_val_phase_loss_, "best_epoch": tr.best_epoch_,
-                     "n_parameters": int(sum(p.numel() for p in tr.model_.parameters())),
-                     "train_time_s": tr.train_time_s_})
+                     "n_parameters": int(sum(p.numel() for p in tr.model_.parameters()))})
     best = min(rows, key=lambda r: r["val_phase_loss"])
     return dict(best["config"]), rows
 

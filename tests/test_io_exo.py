@@ -151,3 +151,19 @@ def test_alternative_unit_suffixes(tmp_path):
     np.testing.assert_allclose(trial.acc, walk.acc, atol=1e-5)
     np.testing.assert_allclose(trial.gyr, walk.gyr, atol=1e-7)
     np.testing.assert_allclose(trial.pitch, walk.pitch, atol=1e-7)
+
+
+def test_two_files_for_the_same_trial(tmp_path):
+    write_exo_cohort(tmp_path)
+    (tmp_path / "S01" / "NA_T01.csv").write_bytes((tmp_path / "S01" / "NA_T1.csv").read_bytes())
+    row = read_exo_participants(tmp_path / "participants.csv").iloc[0]
+    with pytest.raises(DataFormatError, match=r"names the same trial NA_T1 as NA_T"):
+        read_exo_participant(tmp_path / "S01", row)
+
+
+def test_static_trial_too_short(tmp_path):
+    write_exo_cohort(tmp_path)
+    write_exo_trial(tmp_path / "S01" / "static.csv", make_exo_static(seconds=1.0))
+    row = read_exo_participants(tmp_path / "participants.csv").iloc[0]
+    with pytest.raises(DataFormatError, match=r"static.csv: static trial lasts 1.00 s; expected at least 2 s"):
+        read_exo_participant(tmp_path / "S01", row)

@@ -208,6 +208,10 @@ class ExoParticipant:
     """Trials named by the condition order (``<cond>_T1…T<trials_per_condition>``) but absent."""
 
 
+MIN_STATIC_S = 2.0
+"""Shortest static standing trial accepted (docs/formats.md §2)."""
+
+
 def read_exo_participant(
     folder: str | Path,
     row: Mapping,
@@ -257,6 +261,9 @@ def read_exo_participant(
             raise DataFormatError(
                 f, f"condition {cond!r} is not in participant {pid}'s condition_order {'>'.join(order)}"
             )
+        if (cond, k) in found:
+            raise DataFormatError(f, f"names the same trial {cond}_T{k} as {found[(cond, k)].name}; "
+                                     "one file per trial")
         found[(cond, k)] = f
     if static_path is None:
         raise DataFormatError(folder, f"participant {pid}: no {STATIC_TRIAL}.csv (static standing trial)")
@@ -273,7 +280,12 @@ def read_exo_participant(
                         data=read_exo_trial(found[(c, k)], **kw))
         for i, (c, k) in enumerate(ordered, start=1)
     )
+    static = read_exo_trial(static_path, **kw)
+    duration_s = static.time_s.size / rate_hz
+    if duration_s < MIN_STATIC_S:
+        raise DataFormatError(static_path, f"static trial lasts {duration_s:.2f} s; expected at least "
+                                           f"{MIN_STATIC_S:g} s of standing still (it defines gravity for the alignment)")
     return ExoParticipant(
         participant=pid, side=side, condition_order=order,
-        static=read_exo_trial(static_path, **kw), trials=trials, missing=missing,
+        static=static, trials=trials, missing=missing,
     )

@@ -99,6 +99,9 @@ stages:
       - stages/baseline.py
       - gaittools/baseline.py
       - gaittools/align.py
+      - gaittools/pitch.py
+      - gaittools/personalize.py
+      - gaittools/stage1.py
       - gaittools/pretrain.py
       - gaittools/windows.py
       - gaittools/models

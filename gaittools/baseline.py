@@ -24,43 +24,61 @@ import numpy as np
 import pandas as pd
 import torch
 
-from gaittools.align import apply_alignment
 from gaittools.conventions import STATIC_TRIAL, WINDOW_SAMPLES
+from gaittools.stage1 import first_walking_trial
 from gaittools.windows import WindowDataset
 
 CONDITIONS: tuple[str, ...] = ("without_alignment", "with_alignment")
 
 
 def first_walking_trials(exo: pd.DataFrame) -> dict[str, str]:
-    """Each participant's first walking trial (lowest ``trial_index`` that is not the static trial)."""
-    walking = exo[exo["trial"] != STATIC_TRIAL]
-    out = {}
-    for pid, sub in walking.groupby("participant", sort=True):
-        out[str(pid)] = str(sub.loc[sub["trial_index"] == sub["trial_index"].min(), "trial"].iloc[0])
-    missing = sorted(set(map(str, exo["participant"].unique())) - set(out))
-    if missing:
-        raise ValueError(f"exo table: participants {missing} have no walking trial")
-    return out
+    """Each participant's first walking trial (:func:`gaittools.stage1.first_walking_trial`, the
+    one rule of the project: the lowest ``trial_index`` > 0 that is not the static trial)."""
+    return {str(pid): first_walking_trial(sub, name="exo table")[0]
+            for pid, sub in exo.groupby("participant", sort=True)}
 
 
 def post_calibration(exo: pd.DataFrame) -> pd.DataFrame:
-    """The rows of every walking trial except each participant's first one (and not the static trial)."""
-    first = first_walking_trials(exo)
-    is_first = exo["trial"].to_numpy() == exo["participant"].map(first).to_numpy()
-    keep = (exo["trial"] != STATIC_TRIAL).to_numpy() & ~is_first
-    out = exo[keep]
+    """The rows of every walking trial after each participant's first one: the same rule as the
+    Stage 2 evaluation (:func:`gaittools.stage2.evaluation_dataset`), so every comparison is on
+    identical samples."""
+    parts = []
+    for pid, sub in exo.groupby("participant", sort=True):
+        _, first_idx = first_walking_trial(sub, name="exo table")
+        parts.append(sub[(sub["trial_index"] > first_idx) & (sub["trial"] != STATIC_TRIAL)])
+    out = pd.concat(parts) if parts else exo.iloc[:0]
     if out.empty:
         raise ValueError("exo table: no walking trial after the first one")
     return out
 
 
 def zero_shot_dataset(exo: pd.DataFrame, *, rotations: Mapping[str, Any] | None = None,
-                      window: int = WINDOW_SAMPLES) -> WindowDataset:
-    """The evaluated windows of the post-calibration trials, aligned by ``rotations`` when given."""
-    frame = post_calibration(exo)
-    if rotations is not None:
-        frame = apply_alignment(frame, rotations)
-    return WindowDataset.from_frame(frame, window=window, name="exo (post-calibration)")
+                      window: int = WINDOW_SAMPLES, pitch: Mapping[str, Any] | None = None,
+                      pitch_report: dict[str, Any] | None = None) -> WindowDataset:
+    """The evaluated windows of the post-calibration trials.
+
+    With ``rotations`` each participant is prepared exactly as the personalization prepares it
+    (:func:`gaittools.personalize.prepare_participant`: aligned, and the logged pitch replaced by
+    the causal complementary pitch when it fails its check on the calibration trial; ``pitch`` =
+    the ``personalize.pitch`` keywords), so the aligned baseline here and the baseline inside the
+    personalization runs see the same inputs. Without, the raw logged signals. ``pitch_report``,
+    when given, receives each participant's pitch decision."""
+    if rotations is None:
+        frame = post_calibration(exo)
+    else:
+        from gaittools.personalize import prepare_participant
+
+        parts = []
+        for pid, sub in exo.groupby("participant", sort=True):
+            if pid not in rotations:
+                raise ValueError(f"alignment: no rotation R for participant {pid}")
+            prepared, rep = prepare_participant(sub.reset_index(drop=True), rotation=rotations[pid],
+                                                name=str(pid), **dict(pitch or {}))
+            if pitch_report is not None:
+                pitch_report[str(pid)] = rep["source"]
+            parts.append(prepared)
+        frame = post_calibration(pd.concat(parts, ignore_index=True))
+    return WindowDataset.from_frame(frame.reset_index(drop=True), window=window, name="exo (post-calibration)")
 
 
 def _condition_summary(summary: Mapping[str, Any]) -> dict[str, Any]:
@@ -95,17 +113,20 @@ def rmse_change_from_alignment(without: Mapping[str, float], with_: Mapping[str,
 
 def zero_shot_report(models: Mapping[str, torch.nn.Module], exo: pd.DataFrame, rotations: Mapping[str, Any], *,
                      metrics_params: Mapping[str, Any] | None = None, window: int = WINDOW_SAMPLES,
-                     batch_size: int = 2048) -> dict[str, Any]:
+                     batch_size: int = 2048, pitch: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The baseline table: for every model (by architecture name) and both conditions, the metrics of
     :func:`gaittools.metrics.evaluate_predictions` on the post-calibration samples.
 
-    ``rotations`` maps participant → 3x3 R (``alignment.json``'s ``participants.<id>.R``).
+    ``rotations`` maps participant → 3x3 R (``alignment.json``'s ``participants.<id>.R``);
+    ``pitch``: the ``personalize.pitch`` keywords of the trustworthy-pitch check (aligned condition).
     """
     from gaittools.pretrain import evaluate_model
 
+    pitch_sources: dict[str, Any] = {}
     data = {
         "without_alignment": zero_shot_dataset(exo, rotations=None, window=window),
-        "with_alignment": zero_shot_dataset(exo, rotations=rotations, window=window),
+        "with_alignment": zero_shot_dataset(exo, rotations=rotations, window=window, pitch=pitch,
+                                            pitch_report=pitch_sources),
     }
     if not np.array_equal(data["without_alignment"].ends, data["with_alignment"].ends):
         raise AssertionError("aligned and raw datasets evaluate different samples")  # pragma: no cover
@@ -125,6 +146,7 @@ def zero_shot_report(models: Mapping[str, torch.nn.Module], exo: pd.DataFrame, r
         "trials": {str(p): sorted(map(str, pd.unique(g["trial"])))
                    for p, g in ds.meta.iloc[ds.ends].groupby("participant")},
         "n_samples": len(ds),
+        "pitch_source_with_alignment": pitch_sources,
     }
     return report
 

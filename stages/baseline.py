@@ -30,7 +30,8 @@ def main(argv: list[str]) -> int:
               for arch in params["pretrain"]["archs"]}
     report = zero_shot_report(models, exo, rotations, metrics_params=params.get("metrics", {}),
                               window=int(params["windows"]["length"]),
-                              batch_size=int(params["pretrain"].get("eval_batch_size", 2048)))
+                              batch_size=int(params["pretrain"].get("eval_batch_size", 2048)),
+                              pitch=params["personalize"]["pitch"])
     write_json(params["baseline"]["output"], report)
     for arch in models:
         e = report[arch]

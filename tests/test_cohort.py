@@ -50,3 +50,17 @@ def test_a_participant_without_rotation_is_named(tiny_setup):
     partial = {k: v for k, v in rotations.items() if k != "S04"}
     with pytest.raises(CohortError, match="S04"):
         personalize_cohort(exo, model, partial, params=params, progress=False)
+
+
+def test_cohort_baseline_equals_the_zero_shot_stage(tiny_setup):
+    """metrics/baseline.json (aligned) and the baseline inside the personalization runs agree."""
+    from gaittools.baseline import zero_shot_report
+
+    exo, model, rotations, params = tiny_setup
+    table, _, summary = personalize_cohort(exo, model, rotations, params=params, progress=False)
+    rep = zero_shot_report({"tcn": model}, exo, rotations, metrics_params=params["metrics"],
+                           window=int(params["windows"]["length"]), pitch=params["personalize"]["pitch"])
+    aligned = rep["tcn"]["with_alignment"]
+    assert aligned["n_samples"] == summary["stages"]["baseline"]["n_samples"]
+    for pid, row in table.set_index("participant").iterrows():
+        assert aligned["per_participant"][pid]["rmse_pct"] == pytest.approx(row["rmse_pct_baseline"], rel=1e-5)

@@ -123,7 +123,9 @@ def test_zero_shot_baseline_on_post_calibration_cycles(pretrained, tiny_interim)
         assert not ((post["participant"] == pid) & (post["trial"] == trial)).any()
     models = {arch: out[arch][0]["trainer"].model_ for arch in ARCHS}
     identity = {p: np.eye(3).tolist() for p in exo["participant"].unique()}
-    rep = zero_shot_report(models, exo, identity, metrics_params=params["metrics"])
+    keep_pitch = {"min_correlation": -1.0}  # the pitch check always passes: only R acts here
+    rep = zero_shot_report(models, exo, identity, metrics_params=params["metrics"], pitch=keep_pitch)
+    assert set(rep["evaluated"]["pitch_source_with_alignment"].values()) == {"logged"}
     for arch in ARCHS:
         e = rep[arch]
         # identity alignment changes nothing
@@ -134,7 +136,7 @@ def test_zero_shot_baseline_on_post_calibration_cycles(pretrained, tiny_interim)
     # a rotation changes the inputs of that participant only
     pid = sorted(first)[0]
     rot = {**identity, pid: [[1, 0, 0], [0, 0, -1], [0, 1, 0]]}
-    ds0, ds1 = zero_shot_dataset(exo), zero_shot_dataset(exo, rotations=rot)
+    ds0, ds1 = zero_shot_dataset(exo), zero_shot_dataset(exo, rotations=rot, pitch=keep_pitch)
     is_p = (ds0.meta["participant"] == pid).to_numpy()
     gy = CHANNELS.index("gyr_y")
     assert torch.equal(ds0.signals[~is_p], ds1.signals[~is_p])

@@ -173,3 +173,25 @@ stages:
       - viz
     outs:
       - data/viz
+
+  report:
+    cmd: python stages/report.py
+    deps:
+      - stages/report.py
+      - gaittools/report.py
+      # the metrics of every architecture in pretrain.archs
+      - ${pretrain.metrics_dir}/lstm.json
+      - ${pretrain.metrics_dir}/tcn.json
+      - ${pretrain.metrics_dir}/transformer.json
+      - ${baseline.output}
+      - metrics/personalize/lstm.json
+      - metrics/personalize/tcn.json
+      - metrics/personalize/transformer.json
+    params:
+      - pretrain.archs
+    metrics:
+      - metrics/summary.json:
+          cache: false
+    outs:
+      - metrics/tables.md:
+          cache: false

@@ -76,7 +76,8 @@ def personalize_cohort(exo: pd.DataFrame, pretrained: nn.Module, rotations: Mapp
     }
     summary["updates"] = {"mean": float(table["updates"].mean()), "per_participant":
                           dict(zip(table["participant"], table["updates"].astype(int).tolist()))}
-    summary["per_participant"] = table.set_index("participant").to_dict(orient="index")
+    summary["per_participant"] = {pid: {k: (None if isinstance(v, float) and v != v else v) for k, v in row.items()}
+                                  for pid, row in table.set_index("participant").to_dict(orient="index").items()}
     summary["beats_baseline"] = {
         "stage1_all": bool((table["rmse_pct_stage1"] < table["rmse_pct_baseline"]).all()),
         "stage12_all": bool((table["rmse_pct_stage2"] < table["rmse_pct_baseline"]).all()),

@@ -256,7 +256,8 @@ class Personalizer:
             sub = self.samples_[self.samples_["stage"] == stage]
             cyc, part, summ = evaluate_predictions(sub, **dict(self.metrics or {}))
             row = part.iloc[0]
-            out[stage] = {"rmse_pct": float(row["rmse_pct"]), "r2": float(row["r2"]), "f1": float(row["f1"]),
+            out[stage] = {"rmse_pct": float(row["rmse_pct"]), "r2": float(row["r2"]),
+                          "f1": None if not np.isfinite(row["f1"]) else float(row["f1"]),
                           "hs_timing_error_ms": None if not np.isfinite(row["hs_timing_error_ms"])
                           else float(row["hs_timing_error_ms"]),
                           "n_cycles": int(row["n_cycles"])}

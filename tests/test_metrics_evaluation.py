@@ -314,8 +314,18 @@ def test_bad_parameters_and_types():
         evaluate_predictions(_base(), hs_refractory_s=-1.0)
 
 
-def test_participant_without_any_scorable_event_raises():
-    # one cycle only: its heel strikes are both edges, and the prediction never resets
-    df = trial_frame("S09", "T", [120], pred=np.linspace(0.1, 0.6, 120))
-    with pytest.raises(ValueError, match=r"participant\(s\) \['S09'\]: no scorable heel strike"):
-        evaluate_predictions(df)
+def test_participant_without_any_scorable_event_is_not_interpretable():
+    # one cycle only: its heel strikes are both edges, and the prediction never resets. Its F1 is
+    # undefined: N/I for that participant, left out of the F1 group, RMSE and R² still reported
+    lone = trial_frame("S09", "T", [120], pred=np.linspace(0.1, 0.6, 120))
+    _, parts, summ = evaluate_predictions(lone)
+    assert np.isnan(parts.loc[0, "f1"]) and summ["per_participant"]["S09"]["f1"] is None
+    assert summ["f1"]["status"] == "N/I" and summ["f1"]["n"] == 0 and summ["f1"]["not_scorable"] == ["S09"]
+    assert summ["rmse_pct"]["n"] == 1
+    json.dumps(summ, allow_nan=False)
+    both = pd.concat([_base(), lone], ignore_index=True)
+    _, parts2, summ2 = evaluate_predictions(both)
+    scored = parts2.loc[parts2["participant"] != "S09", "f1"]
+    assert summ2["f1"]["n"] == len(scored) and summ2["f1"]["mean"] == pytest.approx(scored.mean())
+    assert summ2["f1"]["not_scorable"] == ["S09"]
+    assert not parts2.loc[parts2["participant"] == "S09", "timing_included"].item()

@@ -234,6 +234,15 @@ def _reference_events(
 
 
 # --- public ------------------------------------------------------------------------------------
+def _f1_group(f1: np.ndarray, scorable: np.ndarray, participants: np.ndarray) -> dict:
+    """Group F1 over the participants that have one; those without are listed (N/I)."""
+    missing = [str(p) for p in participants[~scorable]]
+    if not scorable.any():
+        return {"mean": None, "sd": None, "n": 0, "status": NOT_INTERPRETABLE, "not_scorable": missing}
+    group = group_mean_sd(f1[scorable], ddof=SD_DDOF)
+    return {**group, "not_scorable": missing} if missing else group
+
+
 def evaluate_predictions(
     frame: pd.DataFrame,
     *,
@@ -361,10 +370,11 @@ def evaluate_predictions(
 
     # --- participants -------------------------------------------------------------------------
     total = tp + fp + fn
-    if (total == 0).any():
-        who = list(a["participants"][total == 0])
-        raise ValueError(f"participant(s) {who}: no scorable heel strike (reference or estimated); F1 undefined")
-    f1 = 2.0 * tp / (2.0 * tp + fp + fn)
+    # A participant with no scorable heel strike at all (e.g. every evaluated run is a single
+    # cycle, whose heel strikes are both edges, and the estimate never resets) has no F1: it is
+    # reported as N/I (None) and left out of the F1 group figure and the timing inclusion.
+    scorable = total > 0
+    f1 = np.where(scorable, 2.0 * tp / np.maximum(2.0 * tp + fp + fn, 1), np.nan)
     with np.errstate(divide="ignore", invalid="ignore"):
         timing = np.where(tp > 0, sum_ms / np.maximum(tp, 1), np.nan)
     n_cyc = np.bincount(cycle_p, minlength=n_p)
@@ -379,12 +389,13 @@ def evaluate_predictions(
             "fn": fn,
             "f1": f1,
             "hs_timing_error_ms": timing,
-            "timing_included": f1 >= timing_min_f1,
+            "timing_included": scorable & (np.nan_to_num(f1, nan=-1.0) >= timing_min_f1),
         }
     )
 
     # --- summary --------------------------------------------------------------------------------
-    timing_group = timing_error_group(timing, f1, min_f1=timing_min_f1, min_participants=MIN_PARTICIPANTS_FOR_TIMING)
+    timing_group = timing_error_group(timing[scorable], f1[scorable], min_f1=timing_min_f1,
+                                      min_participants=MIN_PARTICIPANTS_FOR_TIMING)
     timing_group.pop("included")
     per_participant = {}
     for row in participants.itertuples(index=False):
@@ -395,7 +406,7 @@ def evaluate_predictions(
             "tp": int(row.tp),
             "fp": int(row.fp),
             "fn": int(row.fn),
-            "f1": float(row.f1),
+            "f1": None if np.isnan(row.f1) else float(row.f1),
             "hs_timing_error_ms": None if np.isnan(row.hs_timing_error_ms) else float(row.hs_timing_error_ms),
             "timing_included": bool(row.timing_included),
         }
@@ -405,7 +416,7 @@ def evaluate_predictions(
         "n_samples": int(n),
         "rmse_pct": group_mean_sd(participants["rmse_pct"], ddof=SD_DDOF),
         "r2": group_mean_sd(participants["r2"], ddof=SD_DDOF),
-        "f1": group_mean_sd(f1, ddof=SD_DDOF),
+        "f1": _f1_group(f1, scorable, a["participants"]),
         "hs_timing_error_ms": timing_group,
         "events": {
             "tp": int(tp.sum()),

@@ -125,13 +125,17 @@ stages:
           cache: false
           persist: true               # a failed run leaves the committed file in place
 
-  personalize:
+  # The LOSO study (issue 11): every candidate of stage1.grid / stage2.grid for every participant,
+  # sequential LOSO selection, the ablation variants (study.variants). Finished runs are kept in
+  # study.cache_dir (data/cache/study, git-ignored, NOT an out): an interrupted repro loses only the
+  # runs in flight, and a params change that touches only the selection or the tables retrains nothing.
+  study:
     matrix:
       arch: ${pretrain.archs}
-    cmd: python stages/personalize.py ${item.arch}
+    cmd: python stages/study.py ${item.arch}
     deps:
-      - stages/personalize.py
-      - gaittools/cohort.py
+      - stages/study.py
+      - gaittools/study
       - gaittools/personalize.py
       - gaittools/stage1.py
       - gaittools/stage2.py
@@ -143,6 +147,7 @@ stages:
       - gaittools/models
       - gaittools/metrics
       - gaittools/conventions.py
+      - gaittools/_atomic.py
       - ${data.interim_exo}
       - ${align.output}
       - ${pretrain.models_dir}/${item.arch}.pt
@@ -153,18 +158,10 @@ stages:
       - stage1
       - stage2
       - personalize
+      - study
     outs:
+      - data/study/${item.arch}
       - data/runs/personalize/${item.arch}
-    metrics:
-      - metrics/personalize/${item.arch}.json:
-          cache: false
-          persist: true               # a failed run leaves the committed file in place
-    plots:
-      - metrics/plots/personalize_${item.arch}_cycles.csv:
-          cache: false
-          persist: true               # a failed run leaves the committed file in place
-          x: replay_index
-          y: rmse_pct
 
   visualize:
     cmd: python stages/visualize.py

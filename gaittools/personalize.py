@@ -236,11 +236,44 @@ class Personalizer:
         self.stage2_ = None
         return self
 
+    def adopt_stage1(self, frame: pd.DataFrame, pretrained: nn.Module, *, rotation: Any,
+                     stage1: Stage1Calibration, name: str = "table") -> Personalizer:
+        """As :meth:`calibrate`, with a Stage 1 calibration computed elsewhere (the LOSO study's
+        selected snapshot: ``stage1`` is a :class:`~gaittools.stage1.Stage1Calibration` whose
+        ``epochs_``, ``snapshots_``, ``l_ref_``, ``history_``, ``model_``, ``n_windows_``, ``n_cycles_``
+        are set, its largest epoch count the selected one). No training happens here."""
+        pitch_cfg = dict(self.pitch or {})
+        pids = pd.unique(frame["participant"]) if "participant" in frame.columns else []
+        if len(pids) != 1:
+            raise PersonalizeError(f"{name}: expected one participant, got {sorted(map(str, pids))}")
+        self.participant_ = str(pids[0])
+        self._t_start = time.perf_counter()
+        self.alignment_ = rotation
+        self.rotation_ = np.asarray(rotation["R"] if isinstance(rotation, Mapping) else rotation, dtype=np.float64)
+        self.frame_, self.pitch_ = prepare_participant(frame, rotation=rotation, name=name, **pitch_cfg)
+        calib = calibration_dataset(self.frame_, window=int(self.window), name=name)
+        self.stage1_ = stage1
+        ep = _stage1_epochs(stage1)
+        self.stage1_model_ = stage1.model_at(ep)
+        self.l_ref_ = float(stage1.l_ref_[ep])
+        self.calibration_ = {
+            "n_cycles": int(stage1.n_cycles_),
+            "in_sample_rmse_pct": {k: _mean_cycle_rmse_of(m, calib) for k, m in
+                                   (("baseline", pretrained), ("stage1", self.stage1_model_))},
+        }
+        self.stage2_ = None
+        return self
+
     def fit(self, frame: pd.DataFrame, pretrained: nn.Module, *, rotation: Any,
             name: str = "table") -> Personalizer:
         """Run everything on one participant's interim table (all its trials, static included or not)
         with its alignment (the alignment entry or a bare R); ``pretrained`` is not modified."""
         self.calibrate(frame, pretrained, rotation=rotation, name=name)
+        return self.replay(pretrained, name=name)
+
+    def replay(self, pretrained: nn.Module, *, name: str = "table") -> Personalizer:
+        """Stage 2 replay, the zero-shot baseline and the summaries after :meth:`calibrate` or
+        :meth:`adopt_stage1` (``stage2``'s settings, ``seed``)."""
         ev = evaluation_dataset(self.frame_, window=int(self.window), name=name)
         t0 = time.perf_counter()
         baseline = predict_dataset(pretrained, ev)

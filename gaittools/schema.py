@@ -312,6 +312,24 @@ class Stage2(_Section):
     grid: _Stage2Grid
 
 
+class _StudyVariants(_Section):
+    objective_policy: bool = True
+    no_alignment: bool = True
+    scratch: bool = True
+
+
+class Study(_Section):
+    """The LOSO study (gaittools.study)."""
+
+    executor: Literal["local", "ray"] = "local"
+    n_jobs: PosInt = 1
+    ray_address: str | None = None
+    cache_dir: str = "data/cache/study"
+    progress: bool = True
+    variants: _StudyVariants = _StudyVariants()
+    scratch_method: Literal["ft", "lwf"] = "ft"
+
+
 class _Pitch(_Section):
     min_correlation: Annotated[float, Field(gt=0, le=1)]
     time_constant_s: PosFloat
@@ -370,6 +388,7 @@ class Params(_Section):
     stage1: Stage1
     stage2: Stage2
     personalize: Personalize
+    study: Study = Study()
     baseline: Baseline
     viz: Viz
     figures: Figures

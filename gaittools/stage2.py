@@ -275,9 +275,12 @@ class Stage2Replay:
                 "alpha": float(self.alpha), "batch_size": int(self.batch_size), "seed": int(self.seed),
                 "apply_delay_cycles": APPLY_DELAY_CYCLES}
 
-    def run(self, model: nn.Module, dataset: WindowDataset, *, l_ref: float) -> Stage2Replay:
+    def run(self, model: nn.Module, dataset: WindowDataset, *, l_ref: float,
+            prefix: torch.Tensor | None = None) -> Stage2Replay:
         """Replay ``dataset`` (:func:`evaluation_dataset`) from the Stage 1 ``model`` (left untouched;
-        a deep copy is adapted) with the Stage 1 reference loss ``l_ref``."""
+        a deep copy is adapted) with the Stage 1 reference loss ``l_ref``. ``prefix``: the frozen-prefix
+        cache of ``model`` over ``dataset`` (:func:`prefix_cache`, same settings) when the caller
+        already has it (the LOSO study replays many candidates from one Stage 1 model); it is only read."""
         self._check(l_ref)
         self.l_ref_ = float(l_ref)
         if len(dataset) == 0:
@@ -291,8 +294,13 @@ class Stage2Replay:
         y_all = dataset.targets[torch.from_numpy(ends)]
 
         t0 = time.perf_counter()
-        h_all = prefix_cache(net, dataset, batch_size=int(self.prefix_batch_size),
-                             use_sequence=bool(self.use_sequence_prefix))
+        if prefix is None:
+            h_all = prefix_cache(net, dataset, batch_size=int(self.prefix_batch_size),
+                                 use_sequence=bool(self.use_sequence_prefix))
+        else:
+            if prefix.shape[0] != len(dataset):
+                raise Stage2Error(f"stage2: prefix cache has {prefix.shape[0]} rows, the dataset {len(dataset)} windows")
+            h_all = prefix
         self.prefix_time_s_ = time.perf_counter() - t0
         with torch.no_grad():
             s1 = torch.cat([net.adapted_suffix(h_all[lo:lo + int(self.prefix_batch_size)])

@@ -315,6 +315,20 @@ personalize:
     min_correlation: 0.8
     time_constant_s: 1.0
 
+# The LOSO study (gaittools.study, stage study@<arch>): every candidate of stage1.grid / stage2.grid,
+# sequential LOSO selection per architecture and held-out participant, the ablation variants.
+study:
+  executor: local              # local (process pool of n_jobs; 1 = in-process) | ray (study.ray_address / RAY_ADDRESS, else a local Ray)
+  n_jobs: 1                    # local executor: worker processes (one torch thread each)
+  ray_address: null            # e.g. ray://head:10001 or auto; null: $RAY_ADDRESS, else a local Ray
+  cache_dir: data/cache/study  # finished runs by content hash (git-ignored, not a DVC out)
+  progress: false
+  variants:                    # the main variant <stage1.method>_<stage2.policy> always runs
+    objective_policy: true     # {ft, lwf} x {none, conditional, every_cycle, every_2_cycles}
+    no_alignment: true         # noalign_<method>_<policy>: the raw device signals
+    scratch: true              # scratch_<scratch_method>_<policy>: random init, no pre-training, no alignment
+  scratch_method: ft           # LwF against a random teacher is meaningless: the scratch control uses FT
+
 # Zero-shot baseline on the stroke cohort (gaittools.baseline).
 baseline:
   output: metrics/baseline.json

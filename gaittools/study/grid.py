@@ -1,0 +1,127 @@
+"""Candidate grids and study variants from params.yaml (pure: no data, no training).
+
+Stage 1 (``stage1.grid``): one *training group* per (method, lr, λ) — FT has no λ — trained once to
+the largest epoch count with a snapshot at every count of ``stage1.grid.epochs`` (nested epochs,
+:class:`gaittools.stage1.Stage1Calibration`); a *candidate* is (method, lr, λ, epochs).
+Stage 2 (``stage2.grid``): lr × (r, α) × γ for the conditional policy; γ plays no role in the
+every-cycle and every-2-cycles policies (one candidate per lr × (r, α), ``gamma`` None).
+
+Variants (the names of CONTRACT.md):
+
+- ``<ft|lwf>_<none|conditional|every_cycle|every_2_cycles>``: the ablation of the Stage 1 objective ×
+  Stage 2 policy, aligned inputs, pre-trained start (``study.variants.objective_policy``; the MAIN
+  variant ``<stage1.method>_<stage2.policy>`` is always run);
+- ``noalign_<method>_<policy>`` (main method and policy): the raw device signals, as the zero-shot
+  baseline's ``without_alignment`` condition feeds them (``study.variants.no_alignment``);
+- ``scratch_<study.scratch_method>_<policy>`` (main policy): the same architecture from a seeded
+  random initialization, no pre-training, no alignment (``study.variants.scratch``). Its default
+  objective is FT: LwF distils from the starting model, which for a random initialization is noise,
+  so LwF there would only pull the student towards a random function.
+
+Policy ``none`` is Stage 1 alone (no Stage 2 selection, no replay updates).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+METHODS: tuple[str, ...] = ("ft", "lwf")
+POLICIES: tuple[str, ...] = ("none", "conditional", "every_cycle", "every_2_cycles")
+INPUTS: tuple[str, ...] = ("aligned", "noalign", "scratch")
+"""What a variant's runs start from: aligned inputs + pre-trained model; raw inputs + pre-trained
+model; raw inputs + random initialization."""
+
+
+class GridError(ValueError):
+    """A grid or variant setting of params.yaml is unusable (the message names the key)."""
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    method: str          # Stage 1 objective
+    policy: str          # Stage 2 policy ("none": Stage 1 only)
+    inputs: str          # one of INPUTS
+
+    @property
+    def aligned(self) -> bool:
+        return self.inputs == "aligned"
+
+    @property
+    def pretrained(self) -> bool:
+        return self.inputs != "scratch"
+
+
+def main_variant_name(params: Mapping[str, Any]) -> str:
+    return f"{params['stage1']['method']}_{params['stage2']['policy']}"
+
+
+def variants(params: Mapping[str, Any]) -> list[Variant]:
+    """Every variant the study runs, in a fixed order (the main one first)."""
+    method, policy = str(params["stage1"]["method"]), str(params["stage2"]["policy"])
+    st = dict(params.get("study", {}) or {})
+    fam = dict(st.get("variants", {}) or {})
+    scratch_method = str(st.get("scratch_method", "ft"))
+    if scratch_method not in METHODS:
+        raise GridError(f"study.scratch_method: expected one of {METHODS}, got {scratch_method!r}")
+    out = [Variant(f"{method}_{policy}", method, policy, "aligned")]
+    if fam.get("objective_policy", True):
+        for m in METHODS:
+            for p in POLICIES:
+                v = Variant(f"{m}_{p}", m, p, "aligned")
+                if v not in out:
+                    out.append(v)
+    if fam.get("no_alignment", True):
+        out.append(Variant(f"noalign_{method}_{policy}", method, policy, "noalign"))
+    if fam.get("scratch", True):
+        out.append(Variant(f"scratch_{scratch_method}_{policy}", scratch_method, policy, "scratch"))
+    return out
+
+
+def _plain(x: float) -> float:
+    return float(x)
+
+
+def stage1_groups(params: Mapping[str, Any], method: str) -> list[dict[str, Any]]:
+    """The training groups of one Stage 1 objective: ``{"method", "lr", "lwf_lambda", "epochs"}``
+    (``lwf_lambda`` None for FT; ``epochs`` the sorted nested counts), in grid order."""
+    g = params["stage1"]["grid"]
+    epochs = sorted({int(e) for e in g["epochs"]})
+    if not epochs:
+        raise GridError("stage1.grid.epochs: at least one epoch count is needed")
+    lams: list[float | None] = [None] if method == "ft" else [_plain(x) for x in g["lwf_lambda"]]
+    return [{"method": method, "lr": _plain(lr), "lwf_lambda": lam, "epochs": epochs}
+            for lr in g["lr"] for lam in lams]
+
+
+def stage1_candidates(params: Mapping[str, Any], method: str) -> list[dict[str, Any]]:
+    """Every Stage 1 candidate (method, lr, lwf_lambda, epochs) of one objective, in grid order."""
+    return [{**{k: grp[k] for k in ("method", "lr", "lwf_lambda")}, "epochs": e}
+            for grp in stage1_groups(params, method) for e in grp["epochs"]]
+
+
+def stage2_candidates(params: Mapping[str, Any], policy: str) -> list[dict[str, Any]]:
+    """Every Stage 2 candidate of one policy: ``{"policy", "lr", "r", "alpha", "gamma"}`` in grid
+    order (``gamma`` None outside the conditional policy); empty for policy ``none``."""
+    if policy == "none":
+        return []
+    if policy not in POLICIES:
+        raise GridError(f"stage2.policy: expected one of {POLICIES}, got {policy!r}")
+    g = params["stage2"]["grid"]
+    gammas: list[float | None] = [_plain(x) for x in g["gamma"]] if policy == "conditional" else [None]
+    return [{"policy": policy, "lr": _plain(lr), "r": int(r), "alpha": _plain(a), "gamma": gm}
+            for lr in g["lr"] for (r, a) in g["lora"] for gm in gammas]
+
+
+def grid_sizes(params: Mapping[str, Any]) -> dict[str, int]:
+    """Candidates per objective / policy (for the log and the docs)."""
+    out = {f"stage1_{m}": len(stage1_candidates(params, m)) for m in METHODS}
+    out.update({f"stage1_{m}_trainings": len(stage1_groups(params, m)) for m in METHODS})
+    out.update({f"stage2_{p}": len(stage2_candidates(params, p)) for p in POLICIES if p != "none"})
+    return out
+
+
+__all__ = ["INPUTS", "METHODS", "POLICIES", "GridError", "Variant", "grid_sizes", "main_variant_name",
+           "stage1_candidates", "stage1_groups", "stage2_candidates", "variants"]

@@ -1,0 +1,221 @@
+"""One study run = a pure function of (shared inputs, payload), seeded from its key.
+
+Kinds of run (``payload["kind"]``):
+
+``stage1``
+    One Stage 1 training group (method, lr, λ) of one participant, trained once to the largest epoch
+    count of the grid (:class:`gaittools.stage1.Stage1Calibration`, nested snapshots); every snapshot
+    is scored by ``rmse_pct`` = the mean cycle RMSE (%GC) of its predictions over the participant's
+    subsequent trials (the LOSO selection figure) and by ``l_ref``. Tensors: every snapshot's weights.
+``stage2``
+    Stage 2 candidates of one participant from one Stage 1 snapshot (same policy): the frozen-prefix
+    cache of that Stage 1 model is built once and shared by all of them
+    (:meth:`gaittools.stage2.Stage2Replay.run` ``prefix=``). Per candidate: ``rmse_pct`` (mean
+    prequential cycle RMSE) and ``update_count``.
+``final``
+    The held-out participant with its fold's selected configuration: zero-shot, Stage 1 and
+    Stage 1+2 predictions on identical samples, each participant SUMMARY of
+    :func:`gaittools.metrics.evaluate_predictions`, per-condition RMSE and the per-cycle table.
+
+Seeds: every run of a participant and start (inputs kind) shares the seed derived from
+(study seed, kind, inputs, participant) — all candidates see the same minibatch order, dropout
+stream and LoRA initialization, so their differences are the hyperparameters' — never from the order
+of execution. Inputs: ``inputs["frames"][frame_id]`` (a prepared participant table),
+``inputs["models"][model_id]`` = (arch, config, state_dict) of the starting model.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from gaittools.stage1 import Stage1Calibration, calibration_dataset, stage1_from_params
+from gaittools.stage2 import (
+    _cycle_rmse_pct,
+    _cycle_segments,
+    evaluation_dataset,
+    predict_dataset,
+    prefix_cache,
+    replay_samples,
+    stage2_from_params,
+)
+
+STAGE1_KEYS: tuple[str, ...] = ("batch_size", "dropout", "eval_batch_size")
+STAGE2_KEYS: tuple[str, ...] = ("batch_size", "prefix_batch_size", "use_sequence_prefix")
+
+
+def derive_seed(*parts: Any) -> int:
+    """A 31-bit seed from a key (stable across processes, machines and Python versions)."""
+    text = "|".join(map(str, parts))
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little") & 0x7FFFFFFF
+
+
+def build_start_model(spec: tuple[str, Mapping[str, Any], Mapping[str, torch.Tensor]]) -> torch.nn.Module:
+    from gaittools.models import build_model
+
+    arch, config, state = spec
+    m = build_model(arch, **dict(config))
+    m.load_state_dict(dict(state), strict=True)
+    return m.eval()
+
+
+def _cycles_of(ds) -> tuple[np.ndarray, int]:
+    meta = ds.meta.iloc[ds.ends]
+    trial_codes = np.searchsorted(ds.trial_offsets, ds.ends, side="right") - 1
+    bounds = _cycle_segments(trial_codes=trial_codes, cycle=meta["cycle"].to_numpy())
+    return np.repeat(np.arange(bounds.size - 1), np.diff(bounds)), int(bounds.size - 1)
+
+
+def _targets(ds) -> np.ndarray:
+    return ds.targets[torch.from_numpy(ds.ends)].numpy()
+
+
+def _plain(x: Any) -> Any:
+    if isinstance(x, (np.floating, float)):
+        x = float(x)
+        return x if np.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+# --- stage 1 -----------------------------------------------------------------------------------
+
+
+def stage1_run(inputs: Mapping[str, Any], p: Mapping[str, Any]) -> dict[str, Any]:
+    frame = inputs["frames"][p["frame"]]
+    model = build_start_model(inputs["models"][p["model"]])
+    window = int(inputs["window"])
+    calib = calibration_dataset(frame, window=window, name=p["frame"])
+    ev = evaluation_dataset(frame, window=window, name=p["frame"])
+    codes, n_cycles = _cycles_of(ev)
+    tgt = _targets(ev)
+    g = p["group"]
+    kw: dict[str, Any] = {"method": g["method"], "lr": float(g["lr"]), "epochs": list(g["epochs"])}
+    if g["lwf_lambda"] is not None:
+        kw["lwf_lambda"] = float(g["lwf_lambda"])
+    cal = stage1_from_params({k: v for k, v in p["stage1"].items() if k in STAGE1_KEYS},
+                             seed=int(p["seed"]), **kw).fit(model, calib)
+    per = {}
+    snaps = {}
+    for e in cal.epochs_:
+        m = cal.model_at(e)
+        pred = predict_dataset(m, ev)
+        rm = _cycle_rmse_pct(pred=pred, target=tgt, codes=codes, n_cycles=n_cycles)
+        per[str(e)] = {"l_ref": float(cal.l_ref_[e]), "rmse_pct": float(np.mean(rm)), "n_cycles": n_cycles}
+        snaps[str(e)] = {k: v.clone() for k, v in cal.snapshots_[e].items()}
+    hist = [{k: _plain(v) for k, v in row.items()} for row in cal.history_.to_dict(orient="records")]
+    meta = {"epochs": per, "history": hist, "n_windows": int(cal.n_windows_), "n_cycles": int(cal.n_cycles_),
+            "config": cal.config()}
+    return {"meta": meta, "tensors": {"snapshots": snaps}}
+
+
+def stage1_model(inputs: Mapping[str, Any], model_id: str, state: Mapping[str, torch.Tensor]) -> torch.nn.Module:
+    m = build_start_model(inputs["models"][model_id])
+    m.load_state_dict(dict(state), strict=True)
+    for q in m.parameters():
+        q.requires_grad_(False)
+    return m.eval()
+
+
+# --- stage 2 -----------------------------------------------------------------------------------
+
+
+def stage2_run(inputs: Mapping[str, Any], p: Mapping[str, Any]) -> dict[str, Any]:
+    frame = inputs["frames"][p["frame"]]
+    window = int(inputs["window"])
+    ev = evaluation_dataset(frame, window=window, name=p["frame"])
+    s1 = stage1_model(inputs, p["model"], p["stage1_state"])
+    s2cfg = {k: v for k, v in p["stage2"].items() if k in STAGE2_KEYS}
+    h = prefix_cache(s1, ev, batch_size=int(s2cfg.get("prefix_batch_size") or 1024),
+                     use_sequence=bool(s2cfg.get("use_sequence_prefix", True) is not False))
+    out = {}
+    for cid, c in p["candidates"]:
+        rep = _replay(s2cfg, c, seed=int(p["seed"])).run(s1, ev, l_ref=float(p["l_ref"]), prefix=h)
+        out[cid] = {"rmse_pct": float(np.mean(rep.cycles_["rmse_pct"].to_numpy())),
+                    "update_count": int(rep.update_count_), "n_cycles": int(len(rep.cycles_))}
+    return {"meta": out, "tensors": {}}
+
+
+def _replay(s2cfg: Mapping[str, Any], c: Mapping[str, Any], *, seed: int):
+    kw = {"policy": c["policy"], "lr": float(c["lr"]), "r": int(c["r"]), "alpha": float(c["alpha"])}
+    if c.get("gamma") is not None:
+        kw["gamma"] = float(c["gamma"])
+    return stage2_from_params(dict(s2cfg), seed=seed, **kw)
+
+
+# --- the held-out participant --------------------------------------------------------------------
+
+
+def final_run(inputs: Mapping[str, Any], p: Mapping[str, Any]) -> dict[str, Any]:
+    from gaittools.metrics import evaluate_predictions
+
+    frame = inputs["frames"][p["frame"]]
+    window = int(inputs["window"])
+    metrics = dict(inputs.get("metrics") or {})
+    ev = evaluation_dataset(frame, window=window, name=p["frame"])
+    start = build_start_model(inputs["models"][p["model"]])
+    s1 = stage1_model(inputs, p["model"], p["stage1_state"])
+    codes, n_cycles = _cycles_of(ev)
+    tgt = _targets(ev)
+    preds = {"baseline": predict_dataset(start, ev)}
+    c = p.get("candidate")
+    s2cfg = {k: v for k, v in p["stage2"].items() if k in STAGE2_KEYS}
+    if c is None:
+        preds["stage1"] = predict_dataset(s1, ev)
+        triggered = np.zeros(n_cycles, dtype=bool)
+        in_force = np.full(n_cycles, -1, dtype=np.int64)
+        updates = None
+    else:
+        rep = _replay(s2cfg, c, seed=int(p["seed"])).run(s1, ev, l_ref=float(p["l_ref"]))
+        preds["stage1"] = rep.stage1_predictions_
+        preds["stage2"] = rep.predictions_
+        triggered = rep.cycles_["triggered"].to_numpy(dtype=bool)
+        in_force = rep.cycles_["in_force_from"].to_numpy(dtype=np.int64)
+        updates = int(rep.update_count_)
+    samples = replay_samples(ev, preds, replay_index=codes)
+    pid = str(frame["participant"].iloc[0])
+    summ = {}
+    for stage in preds:
+        _, _, s = evaluate_predictions(samples[samples["stage"] == stage], **metrics)
+        summ[stage] = {k: _plain(v) for k, v in s["per_participant"][pid].items()}
+    rm = {stage: _cycle_rmse_pct(pred=preds[stage], target=tgt, codes=codes, n_cycles=n_cycles) for stage in preds}
+    meta_c = ev.meta.iloc[ev.ends].reset_index(drop=True)
+    first = np.r_[0, np.flatnonzero(np.diff(codes)) + 1]
+    cyc = pd.DataFrame({"replay_index": np.arange(n_cycles, dtype=np.int64),
+                        "trial": meta_c["trial"].to_numpy()[first].astype(str),
+                        "condition": meta_c["condition"].to_numpy()[first].astype(str)})
+    per_condition = {}
+    for cond in pd.unique(cyc["condition"]):
+        sel = (cyc["condition"] == cond).to_numpy()
+        per_condition[str(cond)] = {"zero_shot": float(np.mean(rm["baseline"][sel])),
+                                    "stage1": float(np.mean(rm["stage1"][sel])),
+                                    "stage12": float(np.mean(rm["stage2"][sel])) if "stage2" in rm else None}
+    cycles = {"replay_index": cyc["replay_index"].tolist(), "trial": cyc["trial"].tolist(),
+              "condition": cyc["condition"].tolist(),
+              "rmse_pct_zero_shot": [float(v) for v in rm["baseline"]],
+              "rmse_pct_stage1": [float(v) for v in rm["stage1"]],
+              "rmse_pct_stage12": [float(v) for v in rm["stage2"]] if "stage2" in rm else None,
+              "triggered": [bool(v) for v in triggered], "in_force_from": [int(v) for v in in_force]}
+    meta = {"zero_shot": summ["baseline"], "stage1": summ["stage1"], "stage12": summ.get("stage2"),
+            "updates": updates, "n_cycles": n_cycles, "per_condition": per_condition, "cycles": cycles}
+    return {"meta": meta, "tensors": {}}
+
+
+RUNS = {"stage1": stage1_run, "stage2": stage2_run, "final": final_run}
+
+
+def run_task(inputs: Mapping[str, Any], payload: Mapping[str, Any]) -> dict[str, Any]:
+    """Dispatch one run by ``payload["kind"]`` (the function every executor calls)."""
+    return RUNS[payload["kind"]](inputs, payload)
+
+
+__all__ = ["RUNS", "Stage1Calibration", "build_start_model", "derive_seed", "final_run", "run_task",
+           "stage1_model", "stage1_run", "stage2_run"]

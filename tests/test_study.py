@@ -1,0 +1,132 @@
+"""The LOSO study engine (gaittools.study): selection, cache, executors, outputs."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from gaittools.align import participant_rotations, reference_basis
+from gaittools.models import build_model
+from gaittools.study import grid as G
+from gaittools.study.engine import run_study
+from gaittools.study.loso import SelectionError, select_stage1, select_stage2, training_side
+
+
+# --- pure selection --------------------------------------------------------------------------------
+
+
+def test_stage1_selection_uses_the_training_side_only_and_prefers_fewer_epochs():
+    cands = [{"epochs": 5}, {"epochs": 10}, {"epochs": 20}]
+    pids = ["S01", "S02", "S03"]
+    table = {("S01", 0): 0.0, ("S01", 1): 9.0, ("S01", 2): 9.0,   # the held-out participant's own rows
+             ("S02", 0): 4.0, ("S02", 1): 2.0, ("S02", 2): 3.0,
+             ("S03", 0): 4.0, ("S03", 1): 3.0, ("S03", 2): 2.0}
+    best, score = select_stage1(table, cands, participants=pids, held_out="S01")
+    assert best == 1 and score == pytest.approx(2.5)  # tie 2.5 / 2.5: 10 epochs before 20
+    # S01's own rows play no role: change them arbitrarily, same choice
+    t2 = {**table, ("S01", 1): 1e9, ("S01", 2): -1e9}
+    assert select_stage1(t2, cands, participants=pids, held_out="S01") == (best, score)
+    assert select_stage1(table, cands, participants=pids, held_out="S02")[0] == 0  # S01 + S03: 2.0 vs 6.0 vs 5.5
+
+
+def test_stage2_selection_breaks_ties_by_mean_updates_and_needs_every_result():
+    cands = [{"lr": 1}, {"lr": 2}]
+    table = {("S02", 0): (3.0, 40), ("S02", 1): (3.0, 20), ("S03", 0): (2.0, 40), ("S03", 1): (2.0, 30)}
+    assert select_stage2(table, cands, participants=["S01", "S02", "S03"], held_out="S01") == (1, 2.5, 25.0)
+    del table[("S03", 1)]
+    with pytest.raises(SelectionError, match="candidate 1 for participant S03"):
+        select_stage2(table, cands, participants=["S01", "S02", "S03"], held_out="S01")
+    with pytest.raises(SelectionError, match="S09"):
+        training_side(["S01", "S02"], "S09")
+
+
+def test_grids_default_to_the_papers_candidates():
+    from gaittools.params import load_params
+
+    p = load_params("params.yaml")
+    sizes = G.grid_sizes(p)
+    assert sizes["stage1_lwf"] == 3 * 4 * 7 and sizes["stage1_ft"] == 3 * 7
+    assert sizes["stage1_lwf_trainings"] == 12 and sizes["stage1_ft_trainings"] == 3
+    assert sizes["stage2_conditional"] == 36 and sizes["stage2_every_cycle"] == sizes["stage2_every_2_cycles"] == 9
+    assert all(c["gamma"] is None for c in G.stage2_candidates(p, "every_cycle"))
+    names = [v.name for v in G.variants(p)]
+    assert names[0] == f"{p['stage1']['method']}_{p['stage2']['policy']}"
+    assert len(names) == 10 and "noalign_lwf_conditional" in names and "scratch_ft_conditional" in names
+
+
+# --- the engine on the tiny cohort -------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_study_inputs(tiny_interim, tiny_params):
+    nonan, exo = tiny_interim["nonan"], tiny_interim["exo"]
+    basis, _ = reference_basis(nonan, tiny_params["align"])
+    rotations = participant_rotations(exo, basis, tiny_params["align"])
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(3)
+        model = build_model("tcn", **tiny_params["models"]["tcn"]).eval()
+    params = copy.deepcopy(tiny_params)
+    params["stage1"]["grid"] = {"lr": [1e-3, 3e-3], "lwf_lambda": [0.1, 0.4], "epochs": [1, 2]}
+    params["stage2"]["grid"] = {"lr": [1e-3, 3e-3], "lora": [[4, 8]], "gamma": [1, 2]}
+    return exo, model, rotations, params
+
+
+def _study(inputs, tmp_path, **study):
+    exo, model, rotations, params = inputs
+    params = copy.deepcopy(params)
+    params["study"].update(study)
+    return run_study(exo, model, rotations, params=params, cache_dir=tmp_path / "cache")
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tiny_study_inputs, tmp_path_factory):
+    return _study(tiny_study_inputs, tmp_path_factory.mktemp("study"))
+
+
+def test_tiny_study_follows_the_contract(tiny_study, tiny_study_inputs):
+    exo, _, _, params = tiny_study_inputs
+    res = tiny_study["results"]
+    pids = sorted(exo["participant"].unique())
+    assert res["main"] == "lwf_conditional" and set(res["variants"]) == {v.name for v in G.variants(params)}
+    for name, v in res["variants"].items():
+        assert set(v["folds"]) == set(pids) == set(v["participants"])
+        for pid in pids:
+            f, part = v["folds"][pid], v["participants"][pid]
+            assert f["stage1"]["method"] == v["stage1_method"]
+            if v["policy"] == "none":
+                assert f["stage2"] is None and part["stage12"] is None and part["updates"] is None
+            else:
+                assert f["stage2"]["policy"] == v["policy"] and part["stage12"]["n_cycles"] == part["n_cycles"]
+            assert set(part["per_condition"]) == set(exo.loc[exo["participant"] == pid, "condition"]) - {"static"} or \
+                part["per_condition"]
+    json.dumps(res, allow_nan=False)
+    cyc = tiny_study["cycles"]
+    assert list(cyc.columns) == ["variant", "participant", "replay_index", "trial", "condition", "rmse_pct_zero_shot",
+                                 "rmse_pct_stage1", "rmse_pct_stage12", "triggered", "in_force_from"]
+    main = cyc[cyc["variant"] == "lwf_conditional"]
+    for pid in pids:
+        part = res["variants"]["lwf_conditional"]["participants"][pid]
+        rows = main[main["participant"] == pid]
+        assert len(rows) == part["n_cycles"] and rows["triggered"].sum() == part["updates"]
+        assert rows["rmse_pct_stage12"].mean() == pytest.approx(part["stage12"]["rmse_pct"], rel=1e-6)
+    assert cyc.loc[cyc["variant"] == "ft_none", "rmse_pct_stage12"].isna().all()
+
+
+def test_second_run_is_served_from_the_cache_with_identical_results(tiny_study, tiny_study_inputs, tmp_path):
+    import shutil
+
+    first = tiny_study
+    # the cache of the module fixture is elsewhere: a fresh cache, then a rerun on it
+    a = _study(tiny_study_inputs, tmp_path)
+    assert a["runs_computed"]["stage1"] > 0
+    b = _study(tiny_study_inputs, tmp_path)
+    assert b["runs_computed"] == {"stage1": 0, "stage2_tasks": 0, "stage2_candidates": 0, "final": 0}
+    for r in (a, b):
+        assert json.dumps(r["results"], sort_keys=True) == json.dumps(first["results"], sort_keys=True)
+        pd.testing.assert_frame_equal(r["cycles"], first["cycles"])
+    shutil.rmtree(tmp_path / "cache")

@@ -387,7 +387,10 @@ class Personalizer:
         calibrate_only = self.stage2_ is None
         run = self._calibration_doc(name=name) if calibrate_only else self.run_
         if not calibrate_only:
-            paths.update(write_replay_logs(out, samples=self.samples_, cycles=self.cycles_, run={**run, **extra}))
+            cycles = self.cycles_
+            if not timings and "update_ms" in cycles.columns:  # wall clock: only in the one-participant command
+                cycles = cycles.assign(update_ms=np.nan)
+            paths.update(write_replay_logs(out, samples=self.samples_, cycles=cycles, run={**run, **extra}))
         m = self.stage1_model_
         save_checkpoint(out / STAGE1_FILE, m, arch=m.arch, config=m.config,
                         meta={"stage": "stage1", "participant": self.participant_, "config": self.stage1_.config(),

@@ -5,6 +5,9 @@ from __future__ import annotations
 import copy
 import json
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -14,6 +17,7 @@ from gaittools.align import participant_rotations, reference_basis
 from gaittools.models import build_model
 from gaittools.study import grid as G
 from gaittools.study.engine import run_study
+from gaittools.study.executor import ExecutorError, run_all
 from gaittools.study.loso import SelectionError, select_stage1, select_stage2, training_side
 
 
@@ -130,3 +134,133 @@ def test_second_run_is_served_from_the_cache_with_identical_results(tiny_study, 
         assert json.dumps(r["results"], sort_keys=True) == json.dumps(first["results"], sort_keys=True)
         pd.testing.assert_frame_equal(r["cycles"], first["cycles"])
     shutil.rmtree(tmp_path / "cache")
+
+
+def _main_only(inputs):
+    exo, model, rotations, params = inputs
+    params = copy.deepcopy(params)
+    params["study"]["variants"] = {"objective_policy": False, "no_alignment": False, "scratch": False}
+    return exo, model, rotations, params
+
+
+def _selections(res):
+    return {name: v["folds"] for name, v in res["variants"].items()}
+
+
+def test_perturbing_the_held_out_participant_leaves_its_fold_unchanged(tiny_study_inputs, tmp_path):
+    exo, model, rotations, params = _main_only(tiny_study_inputs)
+    base = run_study(exo, model, rotations, params=params, cache_dir=tmp_path / "a")
+    held = "S01"
+    rng = np.random.default_rng(0)
+    bad = exo.copy()
+    sel = (bad["participant"] == held).to_numpy()
+    for col in ("gyr_x", "gyr_y", "gyr_z", "acc_x", "acc_y", "acc_z"):
+        bad.loc[sel, col] = (bad.loc[sel, col] * 1.5 + rng.normal(0.0, 0.5, sel.sum())).astype(bad[col].dtype)
+    pert = run_study(bad, model, rotations, params=params, cache_dir=tmp_path / "b")
+    name = base["results"]["main"]
+    # the perturbation changed the held-out participant's own results ...
+    assert pert["results"]["variants"][name]["participants"][held] != base["results"]["variants"][name]["participants"][held]
+    # ... but not its fold: selection and training-side scores come from the other participants only
+    assert pert["results"]["variants"][name]["folds"][held] == base["results"]["variants"][name]["folds"][held]
+
+
+def test_executor_settings_are_checked():
+    with pytest.raises(ExecutorError, match="study.executor"):
+        run_all(lambda i, p: p, [("a", {})], inputs={}, on_result=lambda *a: None, executor="dask")
+    with pytest.raises(ExecutorError, match="study.n_jobs"):
+        run_all(lambda i, p: p, [("a", {})], inputs={}, on_result=lambda *a: None, n_jobs=0)
+
+
+def test_results_do_not_depend_on_n_jobs(tiny_study_inputs, tmp_path):
+    exo, model, rotations, params = _main_only(tiny_study_inputs)
+    out = {}
+    for n in (1, 2):
+        p = copy.deepcopy(params)
+        p["study"]["n_jobs"] = n
+        out[n] = run_study(exo, model, rotations, params=p, cache_dir=tmp_path / f"n{n}")
+    assert json.dumps(out[1]["results"], sort_keys=True) == json.dumps(out[2]["results"], sort_keys=True)
+    pd.testing.assert_frame_equal(out[1]["cycles"], out[2]["cycles"])
+
+
+@pytest.mark.ray
+def test_results_are_identical_on_a_local_ray(tiny_study_inputs, tmp_path):
+    """``PYTHONPATH=$PWD python -m pytest -m ray tests/test_study.py`` (about a minute: Ray starts)."""
+    ray = pytest.importorskip("ray")
+    import psutil
+
+    exo, model, rotations, params = _main_only(tiny_study_inputs)
+    local = run_study(exo, model, rotations, params=params, cache_dir=tmp_path / "local")
+    before = {p.pid for p in psutil.Process().children(recursive=True)}
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        p = copy.deepcopy(params)
+        p["study"]["executor"] = "ray"
+        on_ray = run_study(exo, model, rotations, params=p, cache_dir=tmp_path / "ray")
+        assert ray.is_initialized()  # a Ray the caller started is left running for the caller
+    finally:
+        ray.shutdown()
+    assert json.dumps(local["results"], sort_keys=True) == json.dumps(on_ray["results"], sort_keys=True)
+    pd.testing.assert_frame_equal(local["cycles"], on_ray["cycles"])
+    # no process of Ray is left behind
+    import time
+
+    for _ in range(50):
+        left = {p.pid for p in psutil.Process().children(recursive=True)} - before
+        if not left:
+            break
+        time.sleep(0.2)
+    assert not left, f"Ray left processes {sorted(left)}"
+
+
+# --- the stage --------------------------------------------------------------------------------------
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run_stage(argv: list[str]) -> int:
+    spec = importlib.util.spec_from_file_location("stage_study", ROOT / "stages" / "study.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main(["stages/study.py", *argv])
+
+
+def test_stage_writes_the_contract_files_byte_identically(tiny_study_inputs, tmp_path, monkeypatch):
+    import yaml
+
+    from gaittools.models.checkpoint import save_checkpoint
+
+    exo, model, rotations, params = _main_only(tiny_study_inputs)
+    params = copy.deepcopy(params)
+    params["study"]["variants"]["objective_policy"] = True   # ft_none etc.: policy none in the files too
+    digests = []
+    for run in ("a", "b"):
+        wd = tmp_path / run
+        (wd / "data" / "models").mkdir(parents=True)
+        monkeypatch.chdir(wd)
+        p = copy.deepcopy(params)
+        p["data"]["interim_exo"] = "data/exo.parquet"
+        p["align"]["output"] = "data/alignment.json"
+        p["pretrain"]["models_dir"] = "data/models"
+        exo.to_parquet(p["data"]["interim_exo"])
+        Path(p["align"]["output"]).write_text(json.dumps({"participants": rotations}))
+        save_checkpoint(Path("data/models/tcn.pt"), model, arch="tcn", config=model.config, meta={"stage": "test"})
+        Path("params.yaml").write_text(yaml.safe_dump(p))
+        assert _run_stage(["tcn", "params.yaml"]) == 0
+        files = sorted(f for f in (wd / "data" / "study" / "tcn").rglob("*") if f.is_file())
+        files += sorted(f for f in (wd / "data" / "runs" / "personalize" / "tcn").rglob("*") if f.is_file())
+        digests.append({str(f.relative_to(wd)): f.read_bytes() for f in files})
+        res = json.loads((wd / "data/study/tcn/results.json").read_text())
+        cyc = pd.read_parquet(wd / "data/study/tcn/cycles.parquet")
+        assert set(cyc["variant"]) == set(res["variants"])
+        for pid in sorted(exo["participant"].unique()):
+            run_doc = json.loads((wd / f"data/runs/personalize/tcn/{pid}/run.json").read_text())
+            part = res["variants"][res["main"]]["participants"][pid]
+            # the run folder is the main variant's fold selection: the same figures
+            assert run_doc["summary"]["stage2"]["rmse_pct"] == pytest.approx(part["stage12"]["rmse_pct"], rel=1e-9)
+            assert run_doc["summary"]["stage1"]["rmse_pct"] == pytest.approx(part["stage1"]["rmse_pct"], rel=1e-9)
+            assert run_doc["update_count"] == part["updates"]
+            assert run_doc["stage1"]["epochs"] == res["variants"][res["main"]]["folds"][pid]["stage1"]["epochs"]
+    assert digests[0].keys() == digests[1].keys()
+    differ = [k for k in digests[0] if digests[0][k] != digests[1][k]]
+    assert not differ, f"not byte-identical: {differ}"

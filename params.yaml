@@ -292,6 +292,7 @@ stage1:
   epochs: [30]                 # epoch counts kept from ONE run (nested); personalize uses the largest
   batch_size: 64               # windows per step (all windows of the trial, stride 1, seeded order)
   dropout: true                # student in train() mode; teacher and L_ref in eval() mode
+  sequence_training: true      # models with an exact sequence form (TCN): one pass over the trial per minibatch (gaittools.stage1)
   grid:                        # the paper's LOSO candidates (one training per (lr, lambda), epochs nested)
     lr: [5.0e-5, 1.0e-4, 2.0e-4]
     lwf_lambda: [0.1, 0.2, 0.4, 0.8]

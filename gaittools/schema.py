@@ -283,6 +283,7 @@ class Stage1(_Section):
     batch_size: PosInt
     dropout: bool
     eval_batch_size: PosInt | None = None
+    sequence_training: bool = False
     grid: _Stage1Grid
 
 

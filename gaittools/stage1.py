@@ -138,6 +138,14 @@ class Stage1Calibration:
     dropout : train the student in train() mode (dropout on, as in pre-training) when True,
         in eval() mode when False. The teacher and L_ref always use eval() mode.
     eval_batch_size : windows per forward when computing teacher outputs and L_ref.
+    sequence_training : for a model with an exact sequence form (``forward_sequence``: the causal
+        TCN), compute each minibatch's outputs by running the model once over the whole trial(s) of
+        its windows and picking the window ends, instead of one forward per 120-sample window: the
+        same outputs (receptive field within the window, float rounding) and the same loss, ~4x
+        fewer convolution positions for a 1000-window trial. In train() mode dropout masks are then
+        drawn per sample of the trial rather than per (window, sample): every window's mask has the
+        same distribution, so the expected gradient is unchanged. Models without a sequence form
+        ignore it.
 
     Results (after :meth:`fit`)
     -------
@@ -151,7 +159,7 @@ class Stage1Calibration:
 
     def __init__(self, *, method: str = "lwf", lr: float = 1e-4, lwf_lambda: float = 0.1,
                  epochs: int | Iterable[int] = 20, batch_size: int = 64, seed: int = 0,
-                 dropout: bool = True, eval_batch_size: int = 1024) -> None:
+                 dropout: bool = True, eval_batch_size: int = 1024, sequence_training: bool = False) -> None:
         self.method = method
         self.lr = lr
         self.lwf_lambda = lwf_lambda
@@ -160,6 +168,7 @@ class Stage1Calibration:
         self.seed = seed
         self.dropout = dropout
         self.eval_batch_size = eval_batch_size
+        self.sequence_training = sequence_training
 
     def _check(self) -> list[int]:
         if self.method not in METHODS:
@@ -199,6 +208,10 @@ class Stage1Calibration:
         self.l_ref_: dict[int, float] = {}
         rows = []
         lam = float(self.lwf_lambda) if lwf else 0.0
+        seq = bool(self.sequence_training) and callable(getattr(student, "forward_sequence", None))
+        if seq:
+            ends_t = torch.from_numpy(dataset.ends)
+            trial_of = torch.from_numpy(np.searchsorted(dataset.trial_offsets, dataset.ends, side="right") - 1)
         ref_time = 0.0
         t0 = time.perf_counter()
         with torch.random.fork_rng(devices=[]):
@@ -208,8 +221,11 @@ class Stage1Calibration:
                 sums = np.zeros(3)
                 for lo in range(0, n, bs):
                     idx = orders[e, lo:lo + bs]
-                    x, y = dataset.batch(idx)
-                    pred = student(x)
+                    if seq:
+                        pred, y = _sequence_batch(student, dataset, idx, ends_t=ends_t, trial_of=trial_of)
+                    else:
+                        x, y = dataset.batch(idx)
+                        pred = student(x)
                     loss, lt, ld = _s1_loss(pred=pred, target=y,
                                             teacher=None if teacher_out is None else teacher_out[idx],
                                             lwf_lambda=lam)
@@ -251,7 +267,28 @@ class Stage1Calibration:
         return {"method": self.method, "lr": float(self.lr),
                 "lwf_lambda": float(self.lwf_lambda) if self.method == "lwf" else None,
                 "epochs": self._check(), "batch_size": int(self.batch_size), "seed": int(self.seed),
-                "dropout": bool(self.dropout)}
+                "dropout": bool(self.dropout), "sequence_training": bool(self.sequence_training)}
+
+
+def _sequence_batch(model: nn.Module, dataset: WindowDataset, idx: torch.Tensor, *, ends_t: torch.Tensor,
+                    trial_of: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(outputs, targets) of the windows ``idx`` through ``model.forward_sequence``: one pass over
+    each trial the minibatch touches (from its first sample to its last needed end)."""
+    ends = ends_t[idx]
+    trials = trial_of[idx]
+    parts = []
+    for t in torch.unique(trials).tolist():
+        sel = torch.nonzero(trials == t).flatten()
+        a = int(dataset.trial_offsets[t])
+        b = int(ends[sel].max()) + 1
+        out = model.forward_sequence(dataset.signals[a:b].unsqueeze(0))[0]
+        parts.append((sel, out[ends[sel] - a]))
+    if len(parts) == 1:  # the usual case: the calibration dataset is one trial, sel = 0..k-1
+        pred = parts[0][1]
+    else:
+        order = torch.cat([p[0] for p in parts])
+        pred = torch.cat([p[1] for p in parts]).index_select(0, torch.argsort(order))
+    return pred, dataset.targets[ends]
 
 
 def reference_loss(model: nn.Module, dataset: WindowDataset, *, batch_size: int = 1024) -> float:
@@ -272,7 +309,7 @@ def stage1_from_params(section: Mapping[str, Any], *, seed: int, **overrides: An
     """A :class:`Stage1Calibration` from the ``stage1:`` section of params.yaml (keys method, lr,
     lwf_lambda, epochs, batch_size, dropout, eval_batch_size; ``grid`` is ignored here) and the
     study seed; ``overrides`` replace keys (e.g. one grid cell's lr and λ)."""
-    keys = ("method", "lr", "lwf_lambda", "epochs", "batch_size", "dropout", "eval_batch_size")
+    keys = ("method", "lr", "lwf_lambda", "epochs", "batch_size", "dropout", "eval_batch_size", "sequence_training")
     unknown = sorted(set(section) - set(keys) - {"grid"})
     if unknown:
         raise Stage1Error(f"stage1: unknown key(s) {unknown}; valid: {list(keys) + ['grid']}")

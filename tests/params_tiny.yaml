@@ -289,6 +289,7 @@ stage1:
   epochs: [1, 2]
   batch_size: 64
   dropout: true
+  sequence_training: true      # models with an exact sequence form (TCN): one pass over the trial per minibatch (gaittools.stage1)
   grid:
     lr: [1.0e-3]
     lwf_lambda: [0.1]

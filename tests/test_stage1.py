@@ -286,3 +286,24 @@ def test_channels_of_the_synthetic_frame_are_canonical():
     walk = f[f["trial"] == "NA_T1"]
     corr = np.corrcoef(np.diff(walk["pitch"].to_numpy()), walk["gyr_y"].to_numpy()[1:])[0, 1]
     assert corr > 0.9
+
+
+def test_sequence_training_matches_window_training_without_dropout(tiny_interim, tiny_params):
+    """The TCN's sequence-form minibatches give the window form's outputs and loss: without dropout
+    the two trainings agree to float rounding (with dropout only the masks' correlation differs)."""
+    from gaittools.models import build_model
+    from gaittools.stage1 import Stage1Calibration, calibration_dataset
+
+    exo = tiny_interim["exo"]
+    frame = exo[exo["participant"] == "S01"].reset_index(drop=True)
+    ds = calibration_dataset(frame, window=int(tiny_params["windows"]["length"]))
+    torch.manual_seed(1)
+    model = build_model("tcn", **tiny_params["models"]["tcn"]).eval()
+    runs = [Stage1Calibration(method="lwf", lr=1e-3, lwf_lambda=0.2, epochs=[2], seed=4, dropout=False,
+                              sequence_training=s).fit(model, ds) for s in (False, True)]
+    np.testing.assert_allclose(runs[0].history_["loss"], runs[1].history_["loss"], rtol=1e-4)
+    for k, v in runs[0].snapshots_[2].items():
+        torch.testing.assert_close(runs[1].snapshots_[2][k], v, rtol=1e-3, atol=1e-5)
+    assert runs[1].config()["sequence_training"] is True
+    moved = max(float((runs[1].snapshots_[2][k] - v).abs().max()) for k, v in model.state_dict().items())
+    assert moved > 1e-4  # it trained

@@ -33,11 +33,12 @@ def stage1_from_selection(sel: Mapping[str, Any], pretrained: torch.nn.Module, *
     import copy
 
     from gaittools.stage1 import Stage1Calibration
+    from gaittools.study.runs import STAGE1_KEYS
 
     c = sel["stage1_candidate"]
     ep = int(sel["epochs"])
     meta = sel["stage1_meta"]
-    kw = {k: stage1_params[k] for k in ("batch_size", "dropout", "eval_batch_size") if stage1_params.get(k) is not None}
+    kw = {k: stage1_params[k] for k in STAGE1_KEYS if stage1_params.get(k) is not None}
     cal = Stage1Calibration(method=c["method"], lr=float(c["lr"]),
                             lwf_lambda=0.0 if c["lwf_lambda"] is None else float(c["lwf_lambda"]), epochs=[ep],
                             seed=int(sel["seed_stage1"]), **kw)

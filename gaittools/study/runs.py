@@ -45,7 +45,7 @@ from gaittools.stage2 import (
     stage2_from_params,
 )
 
-STAGE1_KEYS: tuple[str, ...] = ("batch_size", "dropout", "eval_batch_size")
+STAGE1_KEYS: tuple[str, ...] = ("batch_size", "dropout", "eval_batch_size", "sequence_training")
 STAGE2_KEYS: tuple[str, ...] = ("batch_size", "prefix_batch_size", "use_sequence_prefix")
 
 

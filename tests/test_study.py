@@ -133,6 +133,15 @@ def test_second_run_is_served_from_the_cache_with_identical_results(tiny_study, 
     for r in (a, b):
         assert json.dumps(r["results"], sort_keys=True) == json.dumps(first["results"], sort_keys=True)
         pd.testing.assert_frame_equal(r["cycles"], first["cycles"])
+    # a change of what only the tables use (the event-matching tolerance) recomputes no run at all
+    exo, model, rotations, params = tiny_study_inputs
+    p = copy.deepcopy(params)
+    p["metrics"]["hs_tolerance_s"] = 0.02
+    c = run_study(exo, model, rotations, params=p, cache_dir=tmp_path / "cache")
+    assert c["runs_computed"] == b["runs_computed"]
+    f1 = [v["participants"]["S01"]["stage1"]["tp"] for v in (first["results"]["variants"]["lwf_none"],
+                                                             c["results"]["variants"]["lwf_none"])]
+    assert f1[1] <= f1[0]
     shutil.rmtree(tmp_path / "cache")
 
 

@@ -29,7 +29,7 @@ from gaittools.study import grid as G
 from gaittools.study.cache import Cache, frame_hash, key_hash, state_hash
 from gaittools.study.executor import run_all
 from gaittools.study.loso import select_stage1, select_stage2
-from gaittools.study.runs import STAGE1_KEYS, STAGE2_KEYS, derive_seed, run_task
+from gaittools.study.runs import STAGE1_KEYS, STAGE2_KEYS, derive_seed, run_task, summarize_final
 
 CYCLES_COLUMNS: tuple[str, ...] = ("variant", "participant", "replay_index", "trial", "condition",
                                    "rmse_pct_zero_shot", "rmse_pct_stage1", "rmse_pct_stage12", "triggered",
@@ -246,7 +246,12 @@ def run_study(exo: pd.DataFrame, pretrained: torch.nn.Module, rotations: Mapping
     # --- phase 3: the held-out participants ---------------------------------------------------------
     fin_key: dict[tuple, str] = {}
     fin_res: dict[str, dict] = {}
+    fin_frame: dict[str, str] = {}
     tasks3, keys3 = [], {}
+
+    def _summary(kh: str, res: dict[str, Any]) -> dict[str, Any]:
+        return summarize_final(inputs["frames"][fin_frame[kh]], res, window=window, metrics=inputs["metrics"])
+
     for v in vs:
         for h in pids:
             ci1 = sel1[(v.inputs, v.method, h)][0]
@@ -256,14 +261,15 @@ def run_study(exo: pd.DataFrame, pretrained: torch.nn.Module, rotations: Mapping
             fid, mid = _ids(v.inputs, h)
             key = {"kind": "final", "frame": inputs["frame_hash"][fid], "model": inputs["model_hash"][mid],
                    "stage1": k1, "epochs": ep, "candidate": c, "stage2": s2set, "window": window,
-                   "metrics": inputs["metrics"], "seed": derive_seed(seed, "stage2", v.inputs, h)}
+                   "seed": derive_seed(seed, "stage2", v.inputs, h)}
             kh = key_hash(key)
             fin_key[(v.name, h)] = kh
+            fin_frame[kh] = fid
             if kh in fin_res or kh in keys3:
                 continue
             hit = cache.get("final", kh)
             if hit is not None:
-                fin_res[kh] = hit["meta"]
+                fin_res[kh] = _summary(kh, hit)
                 continue
             keys3[kh] = key
             tasks3.append((kh, {"kind": "final", "frame": fid, "model": mid, "stage1_state": s1_state(
@@ -271,7 +277,7 @@ def run_study(exo: pd.DataFrame, pretrained: torch.nn.Module, rotations: Mapping
 
     def got_fin(kh: str, res: dict[str, Any]) -> None:
         cache.put("final", kh, res, key=keys3[kh])
-        fin_res[kh] = res["meta"]
+        fin_res[kh] = _summary(kh, res)
 
     exec_phase("held-out", tasks3, got_fin)
 
@@ -293,11 +299,8 @@ def run_study(exo: pd.DataFrame, pretrained: torch.nn.Module, rotations: Mapping
                         "score_stage2": None if s is None else float(s[1]),
                         "mean_updates_train": None if s is None else float(s[2])}
             r = fin_res[fin_key[(v.name, h)]]
-            parts[h] = {k: r[k] for k in ("zero_shot", "stage1", "stage12", "updates", "n_cycles", "per_condition")}
-            cy = pd.DataFrame({k: val for k, val in r["cycles"].items() if val is not None})
-            if r["cycles"]["rmse_pct_stage12"] is None:
-                cy["rmse_pct_stage12"] = np.nan
-            cyc_parts.append(cy.assign(variant=v.name, participant=h))
+            parts[h] = r["entry"]
+            cyc_parts.append(r["cycles"].assign(variant=v.name, participant=h))
             gi, ep, _, l_ref = s1_info(v.inputs, v.method, h, ci1)
             selected[(v.name, h)] = {"variant": v, "stage1_candidate": c1, "stage1_group": gi, "epochs": ep,
                                      "l_ref": l_ref, "stage2_candidate": c2,

@@ -14,8 +14,8 @@ Kinds of run (``payload["kind"]``):
     prequential cycle RMSE) and ``update_count``.
 ``final``
     The held-out participant with its fold's selected configuration: zero-shot, Stage 1 and
-    Stage 1+2 predictions on identical samples, each participant SUMMARY of
-    :func:`gaittools.metrics.evaluate_predictions`, per-condition RMSE and the per-cycle table.
+    Stage 1+2 predictions on identical samples and the replay's triggers (tensors); the metrics are
+    computed from them in the calling process (:func:`summarize_final`).
 
 Seeds: every run of a participant and start (inputs kind) shares the seed derived from
 (study seed, kind, inputs, participant) — all candidates see the same minibatch order, dropout
@@ -34,7 +34,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from gaittools.stage1 import Stage1Calibration, calibration_dataset, stage1_from_params
+from gaittools.stage1 import calibration_dataset, stage1_from_params
 from gaittools.stage2 import (
     _cycle_rmse_pct,
     _cycle_segments,
@@ -155,58 +155,70 @@ def _replay(s2cfg: Mapping[str, Any], c: Mapping[str, Any], *, seed: int):
 
 
 def final_run(inputs: Mapping[str, Any], p: Mapping[str, Any]) -> dict[str, Any]:
-    from gaittools.metrics import evaluate_predictions
-
+    """Predictions of the held-out participant (zero-shot, Stage 1, Stage 1+2) and its replay's
+    triggers; the metrics are computed from them by :func:`summarize_final` (so a change of the
+    ``metrics:`` params recomputes no prediction)."""
     frame = inputs["frames"][p["frame"]]
     window = int(inputs["window"])
-    metrics = dict(inputs.get("metrics") or {})
     ev = evaluation_dataset(frame, window=window, name=p["frame"])
     start = build_start_model(inputs["models"][p["model"]])
     s1 = stage1_model(inputs, p["model"], p["stage1_state"])
-    codes, n_cycles = _cycles_of(ev)
-    tgt = _targets(ev)
-    preds = {"baseline": predict_dataset(start, ev)}
+    _, n_cycles = _cycles_of(ev)
+    tensors = {"baseline": torch.from_numpy(predict_dataset(start, ev))}
     c = p.get("candidate")
     s2cfg = {k: v for k, v in p["stage2"].items() if k in STAGE2_KEYS}
     if c is None:
-        preds["stage1"] = predict_dataset(s1, ev)
-        triggered = np.zeros(n_cycles, dtype=bool)
-        in_force = np.full(n_cycles, -1, dtype=np.int64)
+        tensors["stage1"] = torch.from_numpy(predict_dataset(s1, ev))
+        tensors["triggered"] = torch.zeros(n_cycles, dtype=torch.bool)
+        tensors["in_force_from"] = torch.full((n_cycles,), -1, dtype=torch.int64)
         updates = None
     else:
         rep = _replay(s2cfg, c, seed=int(p["seed"])).run(s1, ev, l_ref=float(p["l_ref"]))
-        preds["stage1"] = rep.stage1_predictions_
-        preds["stage2"] = rep.predictions_
-        triggered = rep.cycles_["triggered"].to_numpy(dtype=bool)
-        in_force = rep.cycles_["in_force_from"].to_numpy(dtype=np.int64)
+        tensors["stage1"] = torch.from_numpy(rep.stage1_predictions_)
+        tensors["stage2"] = torch.from_numpy(rep.predictions_)
+        tensors["triggered"] = torch.from_numpy(rep.cycles_["triggered"].to_numpy(dtype=bool).copy())
+        tensors["in_force_from"] = torch.from_numpy(rep.cycles_["in_force_from"].to_numpy(dtype=np.int64).copy())
         updates = int(rep.update_count_)
+    return {"meta": {"updates": updates, "n_cycles": n_cycles}, "tensors": tensors}
+
+
+def summarize_final(frame: pd.DataFrame, result: Mapping[str, Any], *, window: int,
+                    metrics: Mapping[str, Any]) -> dict[str, Any]:
+    """The held-out participant's entry of results.json (CONTRACT.md) and its per-cycle table from
+    the predictions of :func:`final_run`: each stage's participant SUMMARY of
+    :func:`gaittools.metrics.evaluate_predictions` on identical samples, per-condition mean cycle RMSE."""
+    from gaittools.metrics import evaluate_predictions
+
+    ev = evaluation_dataset(frame, window=window, name=str(frame["participant"].iloc[0]))
+    codes, n_cycles = _cycles_of(ev)
+    tgt = _targets(ev)
+    t = result["tensors"]
+    preds = {k: t[k].numpy() for k in ("baseline", "stage1", "stage2") if k in t}
     samples = replay_samples(ev, preds, replay_index=codes)
     pid = str(frame["participant"].iloc[0])
     summ = {}
     for stage in preds:
-        _, _, s = evaluate_predictions(samples[samples["stage"] == stage], **metrics)
+        _, _, s = evaluate_predictions(samples[samples["stage"] == stage], **dict(metrics))
         summ[stage] = {k: _plain(v) for k, v in s["per_participant"][pid].items()}
     rm = {stage: _cycle_rmse_pct(pred=preds[stage], target=tgt, codes=codes, n_cycles=n_cycles) for stage in preds}
     meta_c = ev.meta.iloc[ev.ends].reset_index(drop=True)
     first = np.r_[0, np.flatnonzero(np.diff(codes)) + 1]
     cyc = pd.DataFrame({"replay_index": np.arange(n_cycles, dtype=np.int64),
                         "trial": meta_c["trial"].to_numpy()[first].astype(str),
-                        "condition": meta_c["condition"].to_numpy()[first].astype(str)})
+                        "condition": meta_c["condition"].to_numpy()[first].astype(str),
+                        "rmse_pct_zero_shot": rm["baseline"], "rmse_pct_stage1": rm["stage1"],
+                        "rmse_pct_stage12": rm["stage2"] if "stage2" in rm else np.full(n_cycles, np.nan),
+                        "triggered": t["triggered"].numpy().astype(bool),
+                        "in_force_from": t["in_force_from"].numpy().astype(np.int64)})
     per_condition = {}
     for cond in pd.unique(cyc["condition"]):
         sel = (cyc["condition"] == cond).to_numpy()
         per_condition[str(cond)] = {"zero_shot": float(np.mean(rm["baseline"][sel])),
                                     "stage1": float(np.mean(rm["stage1"][sel])),
                                     "stage12": float(np.mean(rm["stage2"][sel])) if "stage2" in rm else None}
-    cycles = {"replay_index": cyc["replay_index"].tolist(), "trial": cyc["trial"].tolist(),
-              "condition": cyc["condition"].tolist(),
-              "rmse_pct_zero_shot": [float(v) for v in rm["baseline"]],
-              "rmse_pct_stage1": [float(v) for v in rm["stage1"]],
-              "rmse_pct_stage12": [float(v) for v in rm["stage2"]] if "stage2" in rm else None,
-              "triggered": [bool(v) for v in triggered], "in_force_from": [int(v) for v in in_force]}
-    meta = {"zero_shot": summ["baseline"], "stage1": summ["stage1"], "stage12": summ.get("stage2"),
-            "updates": updates, "n_cycles": n_cycles, "per_condition": per_condition, "cycles": cycles}
-    return {"meta": meta, "tensors": {}}
+    entry = {"zero_shot": summ["baseline"], "stage1": summ["stage1"], "stage12": summ.get("stage2"),
+             "updates": result["meta"]["updates"], "n_cycles": n_cycles, "per_condition": per_condition}
+    return {"entry": entry, "cycles": cyc}
 
 
 RUNS = {"stage1": stage1_run, "stage2": stage2_run, "final": final_run}
@@ -217,5 +229,5 @@ def run_task(inputs: Mapping[str, Any], payload: Mapping[str, Any]) -> dict[str,
     return RUNS[payload["kind"]](inputs, payload)
 
 
-__all__ = ["RUNS", "Stage1Calibration", "build_start_model", "derive_seed", "final_run", "run_task",
-           "stage1_model", "stage1_run", "stage2_run"]
+__all__ = ["RUNS", "build_start_model", "derive_seed", "final_run", "run_task", "stage1_model", "stage1_run",
+           "stage2_run", "summarize_final"]

@@ -1,7 +1,12 @@
 """What the sagittal mirror and both-thigh pre-training are worth on left-leg participants (issue 9).
 
     python benchmarks/bench_left_legs.py [--params params.yaml] [--archs lstm tcn transformer]
-        [--out /tmp/bench_left_legs] [--participants S01 S03]
+        [--out /tmp/bench_left_legs] [--participants S01 S03] [--pretrain-only]
+
+Pre-trained models are kept as ``--out/<corpus>_<arch>.pt`` and reused on the next call (their
+training does not depend on the stroke cohort), so ``--pretrain-only`` (right-thigh models) can run ahead
+of a cohort change. ``--both-thighs-from data/models/pretrained`` takes the pipeline's checkpoints (pre-trained
+on both thighs with the same params) instead of training them again.
 
 For every architecture, pre-trains twice on the interim GaitPrint table of ``data.interim_nonan``
 (right thighs only, and both thighs: left thighs aligned to the right one and mirrored), then for
@@ -25,6 +30,7 @@ import torch
 
 from gaittools.align import compose_transforms
 from gaittools.cohort import personalize_cohort
+from gaittools.models.checkpoint import load_checkpoint, save_checkpoint
 from gaittools.params import load_params
 from gaittools.pretrain import pretrain_architecture
 
@@ -35,12 +41,18 @@ def main() -> int:
     ap.add_argument("--archs", nargs="+", default=["lstm", "tcn", "transformer"])
     ap.add_argument("--participants", nargs="*", default=None, help="left-side participants (default: all)")
     ap.add_argument("--out", default="/tmp/bench_left_legs")
+    ap.add_argument("--pretrain-only", action="store_true", help="pre-train (or find) the models and stop")
+    ap.add_argument("--both-thighs-from", default=None, help="folder of <arch>.pt pre-trained on both thighs")
     args = ap.parse_args()
     torch.set_num_threads(1)
     params = load_params(args.params)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     nonan = pd.read_parquet(params["data"]["interim_nonan"])
+    if args.pretrain_only:
+        for arch in args.archs:  # right thighs only: the both-thigh models are the pipeline's (or trained later)
+            _pretrained(nonan, params, arch, "right_only", out=out, both_from=None)
+        return 0
     exo = pd.read_parquet(params["data"]["interim_exo"])
     alignment = json.loads(Path(params["align"]["output"]).read_text())["participants"]
     left = sorted(p for p, e in alignment.items() if e["side"] == "left")
@@ -57,10 +69,7 @@ def main() -> int:
     rows = []
     for arch in args.archs:
         for corpus in ("right_only", "both_thighs"):
-            data = nonan if corpus == "both_thighs" else nonan[nonan["side"] == "right"]
-            t0 = time.perf_counter()
-            model = pretrain_architecture(data.reset_index(drop=True), params, arch)["trainer"].model_
-            print(f"{arch} pre-trained on {corpus} in {time.perf_counter() - t0:.0f} s", flush=True)
+            model = _pretrained(nonan, params, arch, corpus, out=out, both_from=args.both_thighs_from)
             for mirror, rots in entries.items():
                 table, _, _ = personalize_cohort(exo, model, rots, params=params, progress=False)
                 for _, r in table.iterrows():
@@ -76,6 +85,22 @@ def main() -> int:
     print("\nmean over the left-side participants (%GC):")
     print(summary.round(2).to_string())
     return 0
+
+
+def _pretrained(nonan: pd.DataFrame, params: dict, arch: str, corpus: str, *, out: Path,
+                both_from: str | None) -> torch.nn.Module:
+    """The model pre-trained on ``corpus``: from the cache under ``out`` (or ``both_from``), else trained now."""
+    path = Path(both_from) / f"{arch}.pt" if (both_from and corpus == "both_thighs") else out / f"{corpus}_{arch}.pt"
+    if path.is_file():
+        model, _ = load_checkpoint(path)
+        print(f"{arch} pre-trained on {corpus}: {path}", flush=True)
+        return model
+    data = nonan if corpus == "both_thighs" else nonan[nonan["side"] == "right"]
+    t0 = time.perf_counter()
+    model = pretrain_architecture(data.reset_index(drop=True), params, arch)["trainer"].model_
+    print(f"{arch} pre-trained on {corpus} in {time.perf_counter() - t0:.0f} s", flush=True)
+    save_checkpoint(path, model, arch=arch, config=dict(model.config), meta={"corpus": corpus})
+    return model
 
 
 if __name__ == "__main__":

@@ -337,7 +337,7 @@ figures:
 
 # Real-time replay: concurrent 100 Hz inference and Stage 2 adaptation (gaittools.runtime, stage timing).
 timing:
-  duration_s: 60.0             # post-calibration seconds replayed per participant; null: the whole replay (as the paper)
+  duration_s: 30.0             # post-calibration seconds replayed per participant (3000 paced samples); null: the whole replay (as the paper)
   warmup_s: 2.0                # samples stepped and discarded before the measured replay
   pacing: true                 # real 100 Hz pacing (false: as fast as possible)
   backends: [numpy]            # numpy (fastest, measured) | torch (eager) | torchscript (frozen prefix) | window; each ~1 min per participant

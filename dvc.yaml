@@ -206,29 +206,69 @@ stages:
       - ${figures.output_dir}:
           cache: false
 
-  report:
-    cmd: python stages/report.py
+  # Every table of the paper's Results (metrics/tables.md), the group figures `dvc metrics diff`
+  # shows (summary / ablation / conditions: group level only), every LOSO fold's choice
+  # (selection.json), the plot tables of `figures` and `dvc plots`, and the README's figures block
+  # (metrics/readme_figures.md; `python -m gaittools.evaluate --readme` copies it into README.md,
+  # which no stage writes). No wall time enters any of these.
+  evaluate:
+    cmd: python stages/evaluate.py
     deps:
-      - stages/report.py
-      - gaittools/report.py
-      # the metrics of every architecture in pretrain.archs
+      - stages/evaluate.py
+      - gaittools/evaluate.py
+      - gaittools/metrics
+      # the study and metrics of every architecture in pretrain.archs
+      - ${evaluate.study_dir}/lstm
+      - ${evaluate.study_dir}/tcn
+      - ${evaluate.study_dir}/transformer
       - ${pretrain.metrics_dir}/lstm.json
       - ${pretrain.metrics_dir}/tcn.json
       - ${pretrain.metrics_dir}/transformer.json
       - ${baseline.output}
-      - metrics/personalize/lstm.json
-      - metrics/personalize/tcn.json
-      - metrics/personalize/transformer.json
     params:
       - pretrain.archs
+      - figures.input_dir
+      - metrics.timing_min_f1
+      - evaluate
     metrics:
       - metrics/summary.json:
           cache: false
           persist: true               # a failed run leaves the committed file in place
+      - metrics/ablation.json:
+          cache: false
+          persist: true
+      - metrics/conditions.json:
+          cache: false
+          persist: true
     outs:
+      - metrics/selection.json:
+          cache: false
+          persist: true
       - metrics/tables.md:
           cache: false
-          persist: true               # a failed run leaves the committed file in place
+          persist: true
+      - metrics/readme_figures.md:
+          cache: false
+          persist: true
+      # the plot tables (top-level `plots:` below says how dvc plots draws them)
+      - ${figures.input_dir}/cycles_lstm.csv:
+          cache: false
+          persist: true
+      - ${figures.input_dir}/cycles_tcn.csv:
+          cache: false
+          persist: true
+      - ${figures.input_dir}/cycles_transformer.csv:
+          cache: false
+          persist: true
+      - ${figures.input_dir}/participants_lstm.csv:
+          cache: false
+          persist: true
+      - ${figures.input_dir}/participants_tcn.csv:
+          cache: false
+          persist: true
+      - ${figures.input_dir}/participants_transformer.csv:
+          cache: false
+          persist: true
 
   # Concurrent 100 Hz inference and Stage 2 adaptation (issue 12). Its figures are wall-clock times
   # of this machine: metrics/timing/<arch>.json and table.md are git-ignored and deliberately NOT
@@ -254,3 +294,44 @@ stages:
     params:
       - timing
       - pretrain.archs
+
+# `dvc plots show` / `dvc plots diff`: the study's figures from the evaluate stage's tables, drawn
+# by the templates in .dvc/plots/ (the paper's cycle-wise figure: one panel per participant, red
+# dotted update marks, black condition boundaries; participant dot plots per stage and variant).
+plots:
+  - cycles_lstm:
+      template: gait_cycles
+      x: replay_index
+      y:
+        metrics/plots/cycles_lstm.csv: [rmse_pct_baseline, rmse_pct_stage1, rmse_pct]
+      title: "LSTM: cycle-wise RMSE (%GC) over each participant's session"
+  - cycles_tcn:
+      template: gait_cycles
+      x: replay_index
+      y:
+        metrics/plots/cycles_tcn.csv: [rmse_pct_baseline, rmse_pct_stage1, rmse_pct]
+      title: "TCN: cycle-wise RMSE (%GC) over each participant's session"
+  - cycles_transformer:
+      template: gait_cycles
+      x: replay_index
+      y:
+        metrics/plots/cycles_transformer.csv: [rmse_pct_baseline, rmse_pct_stage1, rmse_pct]
+      title: "Transformer: cycle-wise RMSE (%GC) over each participant's session"
+  - participants_lstm:
+      template: gait_participants
+      x: stage
+      y:
+        metrics/plots/participants_lstm.csv: rmse_pct
+      title: "LSTM: participant RMSE (%GC) per stage"
+  - participants_tcn:
+      template: gait_participants
+      x: stage
+      y:
+        metrics/plots/participants_tcn.csv: rmse_pct
+      title: "TCN: participant RMSE (%GC) per stage"
+  - participants_transformer:
+      template: gait_participants
+      x: stage
+      y:
+        metrics/plots/participants_transformer.csv: rmse_pct
+      title: "Transformer: participant RMSE (%GC) per stage"

@@ -323,6 +323,10 @@ baseline:
   output: metrics/baseline.json
 
 
+# The study's tables and metrics (gaittools.evaluate, stage evaluate).
+evaluate:
+  study_dir: data/study          # <arch>/results.json and cycles.parquet of stage study@<arch>
+
 # Rerun recordings (gaittools.viz): `rerun data/viz/S01.rrd`.
 viz:
   arch: transformer            # whose replay logs are recorded

@@ -35,7 +35,7 @@ from gaittools._atomic import atomic_path
 
 CYCLE_COLUMNS: tuple[str, ...] = ("participant", "replay_index", "trial", "condition", "rmse_pct_baseline",
                                   "rmse_pct_stage1", "rmse_pct", "triggered", "in_force_from")
-"""Columns of ``cycles_<arch>.csv`` (gaittools.cohort.CYCLE_PLOT_COLUMNS)."""
+"""Columns of ``cycles_<arch>.csv`` (written by stage evaluate: gaittools.evaluate.CYCLE_PLOT_COLUMNS)."""
 PARTICIPANT_COLUMNS: tuple[str, ...] = ("participant", "variant", "stage", "rmse_pct")
 """Columns of ``participants_<arch>.csv``: one participant's RMSE (%GC) for one variant and stage."""
 CYCLE_SERIES: dict[str, tuple[str, str, str]] = {  # stage -> (column, label, colour)

@@ -327,6 +327,10 @@ class Baseline(_Section):
     output: str
 
 
+class Evaluate(_Section):
+    study_dir: str
+
+
 class Viz(_Section):
     model_config = ConfigDict(extra="allow", frozen=True)
     arch: Literal["lstm", "tcn", "transformer"]
@@ -371,6 +375,7 @@ class Params(_Section):
     stage2: Stage2
     personalize: Personalize
     baseline: Baseline
+    evaluate: Evaluate
     viz: Viz
     figures: Figures
     timing: Timing = Timing()

@@ -325,6 +325,10 @@ viz:
   arch: tcn
   window_s: 10.0
 
+# The study's tables and metrics (gaittools.evaluate, stage evaluate).
+evaluate:
+  study_dir: data/study          # <arch>/results.json and cycles.parquet of stage study@<arch>
+
 # Static figures (gaittools.figures).
 figures:
   input_dir: metrics/plots

@@ -136,7 +136,8 @@ def test_the_stage_writes_the_figures_of_every_architecture(tmp_path, monkeypatc
     assert {p.name: p.read_bytes() for p in out.iterdir()} == first  # a failed run leaves the figures in place
 
 
-def test_the_cycle_columns_are_the_cohort_tables():
-    from gaittools.cohort import CYCLE_PLOT_COLUMNS
+def test_the_cycle_columns_are_the_evaluate_tables():
+    from gaittools.evaluate import CYCLE_PLOT_COLUMNS, PARTICIPANT_PLOT_COLUMNS
 
-    assert CYCLE_COLUMNS == CYCLE_PLOT_COLUMNS
+    assert CYCLE_PLOT_COLUMNS[: len(CYCLE_COLUMNS)] == CYCLE_COLUMNS  # evaluate writes what figures reads
+    assert PARTICIPANT_PLOT_COLUMNS == PARTICIPANT_COLUMNS

@@ -238,10 +238,21 @@ def condition_values(variant: Mapping[str, Any], condition: str, stage: str) -> 
     return pd.Series(vals, dtype=np.float64)
 
 
-def variant_names(results: Mapping[str, Any]) -> dict[str, str]:
-    """Names of the main variant, its unaligned and its scratch twin (present or not)."""
+def variant_names(results: Mapping[str, Any]) -> dict[str, str | None]:
+    """Names of the main variant, its unaligned twin (``noalign_<main>``) and the random-init
+    control (``scratch_<method>_<main policy>``; the study runs it with ``study.scratch_method``,
+    FT by default); None where the study has none."""
     main = results["main"]
-    return {"main": main, "noalign": f"noalign_{main}", "scratch": f"scratch_{main}"}
+    variants = results["variants"]
+    policy = _method_policy(results)[1]
+
+    def pick(prefix: str, exact: str) -> str | None:
+        if exact in variants:
+            return exact
+        same = sorted(v for v in variants if v.startswith(prefix) and v.endswith(f"_{policy}"))
+        return same[0] if same else None
+
+    return {"main": main, "noalign": pick("noalign_", f"noalign_{main}"), "scratch": pick("scratch_", f"scratch_{main}")}
 
 
 def _method_policy(results: Mapping[str, Any]) -> tuple[str, str]:
@@ -293,8 +304,9 @@ def evaluate_arch(arch: str, results: Mapping[str, Any], pretrain: Mapping[str, 
             "stage12": _num(e["stage12"]["rmse_pct"]) if e.get("stage12") else None,
             "updates": e.get("updates") if e.get("stage12") else 0, "n_cycles": e.get("n_cycles"),
         }
+    vals: dict[str, dict[str, pd.DataFrame | None]] = {}
     for key in ("noalign", "scratch"):
-        v = variants.get(names[key])
+        v = variants.get(names[key]) if names[key] else None
         if v is None:
             out[key] = None
             continue
@@ -302,6 +314,7 @@ def evaluate_arch(arch: str, results: Mapping[str, Any], pretrain: Mapping[str, 
         out[key] = {"variant": names[key], "stages": {s: (group(x, min_f1=min_f1) if x is not None else None)
                                                         for s, x in vs.items()},
                     "updates": updates_group(v)}
+        vals[key] = vs
         label = "alignment" if key == "noalign" else "pretrained_vs_scratch"
         for s, x in vs.items():
             if x is None or stages[s] is None:
@@ -310,6 +323,11 @@ def evaluate_arch(arch: str, results: Mapping[str, Any], pretrain: Mapping[str, 
             for pid in participants:
                 if pid in x.index:
                     participants[pid][f"{key}_{s}"] = float(x.loc[pid, "rmse_pct"])
+    if "noalign" in vals and "scratch" in vals:  # pre-training alone: both without alignment
+        for s_ in ("stage1", "stage12"):
+            a, b = vals["noalign"][s_], vals["scratch"][s_]
+            if a is not None and b is not None:
+                red[f"unaligned_vs_scratch_{s_}"] = reduction(b["rmse_pct"], a["rmse_pct"])
     out["reductions"] = red
     out["participants"] = participants
     # per condition after each stage (main variant)
@@ -641,18 +659,19 @@ def tables_markdown(evals: Mapping[str, Mapping[str, Any]], results: Mapping[str
             f"{ARCH_LABELS.get(a, a)} {fmt_red(evals[a]['reductions'].get(f'alignment_{s}'))}" for a in archs)]
     # --- scratch
     L += ["", "## Control: pre-trained vs random initialization (no pre-training, no alignment)", "",
-          "The scratch variant trains the same architecture from random weights with the same Stage 1 / "
-          "Stage 2 protocol and selection; reported whichever way it comes out. Its w/o alignment "
-          "makes the closest comparison the unaligned pre-trained variant, also shown.", ""]
+          "The scratch variant trains the same architecture from random weights (no pre-training, no alignment) "
+          "with the same Stage 1 / Stage 2 protocol and LOSO selection (its Stage 1 objective: `study.scratch_method`); "
+          "reported whichever way it comes out. The unaligned pre-trained variant is shown too: it differs from "
+          "scratch by the pre-training alone (and the Stage 1 objective where they differ).", ""]
     rows = []
     for a in archs:
         ev = evals[a]
-        entries = [("pre-trained, w/ Alig.", ev["stages"]["stage1"], ev["stages"]["stage12"], ev["updates"])]
+        entries = [(f"pre-trained, w/ Alig. (`{ev['main']}`)", ev["stages"]["stage1"], ev["stages"]["stage12"], ev["updates"])]
         if ev["noalign"]:
-            entries.append(("pre-trained, w/o Alig.", ev["noalign"]["stages"]["stage1"],
+            entries.append((f"pre-trained, w/o Alig. (`{ev['noalign']['variant']}`)", ev["noalign"]["stages"]["stage1"],
                             ev["noalign"]["stages"]["stage12"], ev["noalign"]["updates"]))
         if ev["scratch"]:
-            entries.append(("random init (scratch)", ev["scratch"]["stages"]["stage1"],
+            entries.append((f"random init (`{ev['scratch']['variant']}`)", ev["scratch"]["stages"]["stage1"],
                             ev["scratch"]["stages"]["stage12"], ev["scratch"]["updates"]))
         else:
             rows.append([ARCH_LABELS.get(a, a), "random init (scratch)", "not run", "–", "–", "–"])
@@ -663,11 +682,12 @@ def tables_markdown(evals: Mapping[str, Mapping[str, Any]], results: Mapping[str
                          fmt_ms(upd, 1) if s12 else "0"])
     L += _table(["Model", "Initialization", "Stage 1 RMSE (%GC)", "Stage 1+2 RMSE (%GC)", "F1 (final)", "Updates"],
                 rows)
-    L += ["", "RMSE reduction of the pre-trained (aligned, main) model vs the scratch model:", ""]
-    for s in ("stage1", "stage12"):
-        L += [f"- {STAGE_LABELS[s]}: " + "; ".join(
-            f"{ARCH_LABELS.get(a, a)} {fmt_red(evals[a]['reductions'].get(f'pretrained_vs_scratch_{s}'))}"
-            for a in archs)]
+    for key, text in (("pretrained_vs_scratch", "the pre-trained main model (aligned)"),
+                      ("unaligned_vs_scratch", "the pre-trained unaligned model")):
+        L += ["", f"RMSE reduction of {text} vs the scratch model:", ""]
+        for s in ("stage1", "stage12"):
+            L += [f"- {STAGE_LABELS[s]}: " + "; ".join(
+                f"{ARCH_LABELS.get(a, a)} {fmt_red(evals[a]['reductions'].get(f'{key}_{s}'))}" for a in archs)]
     # --- participant level
     L += ["", "## Participant-level RMSE (%GC)", ""]
     rows = []

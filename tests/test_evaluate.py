@@ -36,7 +36,7 @@ def _summary(rng, rmse, f1=None):
 def _variant(rng, arch, method, policy, *, aligned=True, pretrained=True, level=3.0, zs_f1=None):
     folds, parts = {}, {}
     for i, pid in enumerate(PIDS):
-        folds[pid] = {"stage1": {"method": method, "lr": [5e-5, 1e-4, 2e-4][i % 3], "lwf_lambda": 0.1 if i < 4 else 0.2,
+        folds[pid] = {"stage1": {"method": method, "lr": [5e-5, 1e-4, 2e-4][i % 3], "lwf_lambda": None if method == "ft" else (0.1 if i < 4 else 0.2),
                                  "epochs": [20, 30][i % 2]},
                       "stage2": None if policy == "none" else {"policy": policy, "lr": 1e-4, "r": 16, "alpha": 32,
                                                                "gamma": 1.0 if i != 2 else 2.0},
@@ -68,7 +68,9 @@ def make_results(arch, seed, *, main="lwf_conditional"):
             variants[f"{m}_{p}"] = _variant(rng, arch, m, p,
                                             zs_f1=[0.9, 0.2, 0.6, 0.1, 0.0] if arch == "transformer" else None)
     variants[f"noalign_{main}"] = _variant(rng, arch, *main.split("_", 1), aligned=False, level=3.6)
-    variants[f"scratch_{main}"] = _variant(rng, arch, *main.split("_", 1), aligned=False, pretrained=False, level=6.0)
+    # the study's control: scratch_<study.scratch_method>_<main policy>, FT by default
+    variants[f"scratch_ft_{main.split('_', 1)[1]}"] = _variant(rng, arch, "ft", main.split("_", 1)[1], aligned=False,
+                                                               pretrained=False, level=6.0)
     return {"arch": arch, "main": main, "variants": variants}
 
 
@@ -253,7 +255,7 @@ def test_reductions_are_means_of_participant_wise_reductions(study):
         s12 = _vals(results, a, "lwf_conditional", "stage12")
         zs = _vals(results, a, "lwf_conditional", "zero_shot")
         na = _vals(results, a, "noalign_lwf_conditional", "stage12")
-        sc = _vals(results, a, "scratch_lwf_conditional", "stage12")
+        sc = _vals(results, a, "scratch_ft_conditional", "stage12")
         red = summary[a]["reduction_pct"]
         for key, (b, af) in {"stage1_vs_zero_shot": (zs, s1), "stage12_vs_stage1": (s1, s12),
                              "alignment_stage12": (na, s12), "pretrained_vs_scratch_stage12": (sc, s12)}.items():
@@ -325,7 +327,7 @@ def test_other_main_policy_changes_the_metrics(study):
         results[a]["main"] = "lwf_every_cycle"
         v = results[a]["variants"]
         v["noalign_lwf_every_cycle"] = v.pop("noalign_lwf_conditional")
-        v["scratch_lwf_every_cycle"] = v.pop("scratch_lwf_conditional")
+        v["scratch_ft_every_cycle"] = v.pop("scratch_ft_conditional")
         c = pd.read_parquet(root / "data" / "study" / a / "cycles.parquet")
         c.loc[c["variant"] == "lwf_conditional", "variant"] = "x"
         c.loc[c["variant"] == "lwf_every_cycle", "variant"] = "lwf_conditional"
@@ -343,7 +345,7 @@ def test_missing_variants_show_as_not_run(study):
     results = json.loads(json.dumps(results))
     for a in ARCHS:
         del results[a]["variants"]["ft_every_2_cycles"]
-        del results[a]["variants"]["scratch_lwf_conditional"]
+        del results[a]["variants"]["scratch_ft_conditional"]
     files = _evaluate(root, results)
     md = files["metrics/tables.md"]
     assert "| LSTM | FT | Periodic (every 2 cycles) | not run | – |" in md

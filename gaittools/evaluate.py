@@ -284,8 +284,11 @@ def evaluate_arch(arch: str, results: Mapping[str, Any], pretrain: Mapping[str, 
     stages = {s: stage_values(main, s) for s in STAGES}
     out["stages"] = {s: (group(v, min_f1=min_f1) if v is not None else None) for s, v in stages.items()}
     out["updates"] = updates_group(main)
-    out["n_cycles"] = {p: int(_num(main["participants"][p].get("n_cycles"))) if main["participants"][p].get("n_cycles")
-                       is not None else None for p in sorted(main["participants"])}
+    # the study's own zero-shot (its held-out runs) against metrics/baseline.json's aligned one
+    common = sorted(set(stages["zero_shot"].index) & set(zs["with_alignment"].index))
+    out["zero_shot_mismatch"] = (float(np.max(np.abs(stages["zero_shot"].loc[common, "rmse_pct"].to_numpy()
+                                                     - zs["with_alignment"].loc[common, "rmse_pct"].to_numpy())))
+                                 if common else None)
     fin = final_stage(main)
     out["final_stage"] = fin
     red: dict[str, Any] = {
@@ -396,7 +399,7 @@ def participant_plot_table(ev: Mapping[str, Any]) -> pd.DataFrame:
     """Participant RMSE per variant and stage (the dot plots): with alignment (main), without
     alignment (zero-shot raw, and the unaligned twin's stages), from scratch (random init)."""
     rows = []
-    for pid, p in ev["participants"].items():
+    for pid, p in ev["participants"].items():  # sorted below: variant, stage, participant
         rows.append((pid, "with_alignment", "zero_shot", p["zero_shot"]))
         rows.append((pid, "with_alignment", "stage1", p["stage1"]))
         rows.append((pid, "with_alignment", "stage12", p["stage12"]))
@@ -407,7 +410,7 @@ def participant_plot_table(ev: Mapping[str, Any]) -> pd.DataFrame:
         rows.append((pid, "scratch", "stage12", p.get("scratch_stage12")))
     t = pd.DataFrame(rows, columns=list(PARTICIPANT_PLOT_COLUMNS))
     t = t[t["rmse_pct"].notna()]
-    order = {"with_alignment": 0, "without_alignment": 1, "scratch": 2}
+    order = {"without_alignment": 0, "with_alignment": 1, "scratch": 2}  # the figures' grey, blue, then the control
     t = t.assign(_v=t["variant"].map(order), _s=t["stage"].map({s: i for i, s in enumerate(STAGES)}))
     t = t.sort_values(["_v", "_s", "participant"], kind="stable").drop(columns=["_v", "_s"])
     return t.reset_index(drop=True)
@@ -509,8 +512,11 @@ def _f(x: Any, digits: int = 2) -> str:
 
 
 def _hp(x: Any) -> str:
+    """A hyperparameter as the paper writes it: 1e-04, 0.1, 16 (integral floats without '.0')."""
     if x is None:
         return "–"
+    if isinstance(x, float) and x.is_integer() and abs(x) < 1e4:
+        return str(int(x))
     if isinstance(x, float) and x != 0 and (abs(x) < 1e-2 or abs(x) >= 1e4):
         return f"{x:.0e}"
     return str(x)
@@ -552,7 +558,7 @@ def tables_markdown(evals: Mapping[str, Mapping[str, Any]], results: Mapping[str
                          _hp(s1.get("lr")), _hp(s1.get("lwf_lambda")) if s1.get("method") == "lwf" else "–",
                          _hp(s1.get("epochs")), _f(f.get("score_stage1")),
                          POLICY_LABELS.get(s2.get("policy"), "–") if s2 else "–", _hp(s2.get("lr")),
-                         f"({s2['r']}, {s2['alpha']})" if s2.get("r") is not None else "–",
+                         f"({_hp(s2['r'])}, {_hp(s2['alpha'])})" if s2.get("r") is not None else "–",
                          _hp(s2.get("gamma")) if s2.get("policy") == "conditional" else "–",
                          _f(f.get("score_stage2")), _f(f.get("mean_updates_train"), 1)])
     L += _table(["Model", "Held out", "Stage 1", "lr", "λ", "epochs", "score S1", "Stage 2", "lr", "LoRA (r, α)",
@@ -595,6 +601,12 @@ def tables_markdown(evals: Mapping[str, Mapping[str, Any]], results: Mapping[str
             upd = fmt_ms(ev["updates"], 1) if s == "stage12" else "0"
             rows.append([ARCH_LABELS.get(a, a), STAGE_LABELS[s], *_metric_row(g), upd])
     L += _table(["Model", "Cond.", "RMSE (%GC)", "R²", "F1", "HS timing error (ms)", "Updates"], rows)
+    bad = {a: evals[a]["zero_shot_mismatch"] for a in archs
+           if evals[a]["zero_shot_mismatch"] is None or evals[a]["zero_shot_mismatch"] > 1e-3}
+    L += ["", "w/o Adapt. is the aligned zero-shot of the study's held-out runs; "
+          + ("it equals the aligned row of the zero-shot table above (participant RMSE within 0.001 %GC)." if not bad
+             else "it DIFFERS from the aligned zero-shot table above (max participant |ΔRMSE| %GC: "
+             + ", ".join(f"{ARCH_LABELS.get(a, a)} {_f(v, 3)}" for a, v in bad.items()) + ").")]
     L += ["", "Mean participant-wise RMSE reductions:", ""]
     for key, label in (("stage1_vs_zero_shot", "Stage 1 vs w/o adapt. (aligned zero-shot)"),
                        ("stage12_vs_stage1", "Stage 1+2 vs Stage 1"),
@@ -862,6 +874,7 @@ def update_readme(readme: str | Path = "README.md", block_file: str | Path = REA
 
 def main(argv: Sequence[str] | None = None) -> int:
     import argparse
+    import sys
 
     ap = argparse.ArgumentParser(prog="python -m gaittools.evaluate",
                                  description="Copy metrics/readme_figures.md into README.md's figures block.")
@@ -872,7 +885,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         changed = update_readme(args.readme, args.block)
     except EvaluateError as exc:
-        print(f"evaluate: error: {exc}")
+        print(f"evaluate: error: {exc}", file=sys.stderr)
         return 2
     print(f"{args.readme}: {'figures block updated' if changed else 'figures block already up to date'}")
     return 0

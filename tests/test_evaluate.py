@@ -286,7 +286,7 @@ def test_metrics_are_compact_group_level_and_selection_has_every_fold(study):
             assert folds == results[a]["variants"][v]["folds"]
     md = (root / "metrics" / "tables.md").read_text()
     assert "- λ: 0.1 in 12 of 15, 0.2 in 3 of 15" in md
-    assert "- γ: 1.0 in 12 of 15, 2.0 in 3 of 15" in md
+    assert "- γ: 1 in 12 of 15, 2 in 3 of 15" in md
     assert "| TCN | S03 | LwF | 2e-04 | 0.1 | 20 |" in md
 
 

@@ -393,3 +393,50 @@ def test_committed_readme_block_matches_the_metrics():
     if not block.is_file():
         pytest.skip("metrics/readme_figures.md not generated yet (dvc repro evaluate)")
     assert replace_block(readme, block.read_text()) == readme
+
+
+def test_dvc_yaml_declares_every_output_and_plots_use_the_written_columns(study):
+    """The evaluate stage's outs are exactly what it writes; the declared metrics are the compact
+    files; each top-level plot draws columns the plot tables have, with a template that exists."""
+    import yaml
+
+    root, _ = study
+    dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+    stage = dvc["stages"]["evaluate"]
+    assert "report" not in dvc["stages"]
+    subst = {"${figures.input_dir}": "metrics/plots", "${evaluate.study_dir}": "data/study",
+             "${baseline.output}": "metrics/baseline.json", "${pretrain.metrics_dir}": "metrics/pretrain"}
+
+    def names(entries):
+        out = []
+        for e in entries:
+            p = next(iter(e)) if isinstance(e, dict) else e
+            for k, v in subst.items():
+                p = p.replace(k, v)
+            out.append(p)
+        return out
+
+    metrics, outs = names(stage["metrics"]), names(stage["outs"])
+    assert sorted(metrics) == sorted(METRICS_FILES)
+    assert sorted(metrics + outs) == sorted(OUTPUTS)
+    for e in stage["metrics"] + stage["outs"]:
+        props = next(iter(e.values()))
+        assert props == {"cache": False, "persist": True}
+    deps = names(stage["deps"])
+    assert {f"data/study/{a}" for a in ARCHS} <= set(deps) and "metrics/baseline.json" in deps
+    columns = {"cycles": set(CYCLE_PLOT_COLUMNS), "participants": {"participant", "variant", "stage", "rmse_pct"}}
+    plots = {next(iter(p)): next(iter(p.values())) for p in dvc["plots"]}
+    assert set(plots) == {f"{k}_{a}" for k in columns for a in ARCHS}
+    for pid, props in plots.items():
+        kind = pid.split("_")[0]
+        (path, ys), = props["y"].items()
+        assert path in OUTPUTS and path.endswith(f"/{pid}.csv")
+        ys = [ys] if isinstance(ys, str) else ys
+        assert {props["x"], *ys} <= columns[kind]
+        header = set((root / path).read_text().splitlines()[0].split(","))
+        assert {props["x"], *ys} <= header
+        template = json.loads((ROOT / ".dvc" / "plots" / f"{props['template']}.json").read_text())
+        text = json.dumps(template)
+        assert '"<DVC_METRIC_DATA>"' in text and "<DVC_METRIC_X>" in text and "<DVC_METRIC_Y>" in text
+        for field in re.findall(r'"field": "([a-z_]+)"', text):
+            assert field in columns[kind] | {"rev", "field", "boundary"}, (pid, field)

@@ -440,3 +440,18 @@ def test_dvc_yaml_declares_every_output_and_plots_use_the_written_columns(study)
         assert '"<DVC_METRIC_DATA>"' in text and "<DVC_METRIC_X>" in text and "<DVC_METRIC_Y>" in text
         for field in re.findall(r'"field": "([a-z_]+)"', text):
             assert field in columns[kind] | {"rev", "field", "boundary"}, (pid, field)
+
+
+def test_readme_command_line(tmp_path, capsys):
+    from gaittools.evaluate import main
+
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{README_BEGIN}\n{README_END}\n")
+    block = tmp_path / "b.md"
+    block.write_text("x\n")
+    assert main(["--readme", str(readme), "--block", str(block)]) == 0
+    assert "updated" in capsys.readouterr().out and readme.read_text() == f"{README_BEGIN}\nx\n{README_END}\n"
+    assert main(["--readme", str(readme), "--block", str(block)]) == 0
+    assert "already up to date" in capsys.readouterr().out
+    assert main(["--readme", str(readme), "--block", str(tmp_path / "none.md")]) == 2
+    assert "none.md: file not found" in capsys.readouterr().err

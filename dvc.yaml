@@ -229,6 +229,7 @@ stages:
       - pretrain.archs
       - figures.input_dir
       - metrics.timing_min_f1
+      - data.source
       - evaluate
     metrics:
       - metrics/summary.json:

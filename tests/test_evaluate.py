@@ -455,3 +455,20 @@ def test_readme_command_line(tmp_path, capsys):
     assert "already up to date" in capsys.readouterr().out
     assert main(["--readme", str(readme), "--block", str(tmp_path / "none.md")]) == 2
     assert "none.md: file not found" in capsys.readouterr().err
+
+
+def test_readme_block_holds_the_recomputed_figures(study):
+    root, results = study
+    block = (root / "metrics" / "readme_figures.md").read_text()
+    s12 = [_ms(_vals(results, a, "lwf_conditional", "stage12")) for a in ARCHS]
+    assert f"| Stage 1+2 RMSE (conditional) | {' | '.join(s12)} |" in block
+    zs = [f"{np.mean(_vals(results, a, 'noalign_lwf_conditional', 'zero_shot')):.2f} → "
+          f"{np.mean(_vals(results, a, 'lwf_conditional', 'zero_shot')):.2f}" for a in ARCHS]
+    assert f"| stroke zero-shot RMSE, without → with alignment | {' | '.join(zs)} |" in block
+    assert "simulated data (`data.source: synthetic`)" in block
+    # the README copy of it: one call makes README hold it verbatim, the second changes nothing
+    readme = root / "README.md"
+    readme.write_text(f"# gaittools\n\n{README_BEGIN}\nstale\n{README_END}\n")
+    assert update_readme(readme, root / "metrics" / "readme_figures.md")
+    assert block in readme.read_text() and "stale" not in readme.read_text()
+    assert not update_readme(readme, root / "metrics" / "readme_figures.md")

@@ -446,7 +446,7 @@ def metrics_files(evals: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str,
         summary[arch] = s
         ablation[arch] = {k: {"rmse_mean": _r(v["rmse_pct"]["mean"]), "rmse_sd": _r(v["rmse_pct"]["sd"]),
                               "updates": _r(v["updates"]["mean"], 2)} for k, v in ev["ablation"].items()}
-        conditions[arch] = {c: {s_: _r(g["mean"]) if g else None for s_, g in v.items()}
+        conditions[arch] = {c: {s_: {"mean": _r(g["mean"]), "sd": _r(g["sd"])} if g else None for s_, g in v.items()}
                             for c, v in ev["per_condition"].items()}
     return {"metrics/summary.json": summary, "metrics/ablation.json": ablation, "metrics/conditions.json": conditions}
 

@@ -472,3 +472,16 @@ def test_readme_block_holds_the_recomputed_figures(study):
     assert update_readme(readme, root / "metrics" / "readme_figures.md")
     assert block in readme.read_text() and "stale" not in readme.read_text()
     assert not update_readme(readme, root / "metrics" / "readme_figures.md")
+
+
+def test_conditions_metrics_are_participant_means_per_condition(study):
+    root, results = study
+    cond = json.loads((root / "metrics" / "conditions.json").read_text())
+    for a in ARCHS:
+        parts = results[a]["variants"]["lwf_conditional"]["participants"]
+        assert list(cond[a]) == ["AIF", "NA", "PD"]  # sorted keys in the file
+        for c in ("NA", "PD", "AIF"):
+            for s in ("zero_shot", "stage1", "stage12"):
+                v = [parts[p]["per_condition"][c][s] for p in PIDS if c in parts[p]["per_condition"]]
+                assert cond[a][c][s]["mean"] == pytest.approx(np.mean(v), abs=1e-4)
+                assert cond[a][c][s]["sd"] == pytest.approx(np.std(v, ddof=1), abs=1e-4)

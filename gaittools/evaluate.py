@@ -654,6 +654,16 @@ def tables_markdown(evals: Mapping[str, Mapping[str, Any]], results: Mapping[str
                 rows.append([ARCH_LABELS.get(a, a), METHOD_LABELS[m], POLICY_LABELS[p], fmt_ms(v["rmse_pct"]), upd])
     L += _table(["Model", "Stage 1", "Stage 2 LoRA policy", "RMSE (%GC)", "Updates"], rows)
     L += ["", *ablation_text(evals)]
+    L += ["", "Participant-level RMSE (%GC) of the ablation variants (final stage of each):", ""]
+    names = [f"{m}_{p}" for m in METHODS for p in POLICIES]
+    rows = []
+    for a in archs:
+        abl = evals[a]["ablation"]
+        for pid in evals[a]["participants"]:
+            rows.append([ARCH_LABELS.get(a, a), pid,
+                         *(_f(abl[n]["per_participant"].get(pid)) if n in abl else "–" for n in names)])
+    L += _table(["Model", "Participant", *(f"{METHOD_LABELS[n.split('_', 1)[0]]} {POLICY_LABELS[n.split('_', 1)[1]]}"
+                                           for n in names)], rows)
     # --- final with / without alignment
     L += ["", "## Final personalized models with and without functional IMU alignment", ""]
     rows = []

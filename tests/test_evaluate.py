@@ -189,6 +189,8 @@ def test_tables_hold_group_figures_recomputed_here(study):
         # ablation rows: every method x policy with its update count (0 for Stage 1 only)
         s1ft = _vals(results, a, "ft_none", "stage1")
         assert f"| {label} | FT | None (Stage 1 only) | {_ms(s1ft)} | 0 |" in md
+        ft_row = next(line for line in _section(md, "Ablation").splitlines() if line.startswith(f"| {label} | S02 |"))
+        assert ft_row.split(" | ")[2] == f"{_vals(results, a, 'ft_none', 'stage1')[1]:.2f}"
         every = _vals(results, a, "lwf_every_cycle", "stage12")
         n = [N_CYCLES[p] for p in PIDS]
         assert f"| {label} | LwF | Every cycle | {_ms(every)} | {_ms(n, 1)} |" in md

@@ -442,7 +442,8 @@ def metrics_files(evals: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str,
             s["noalign_final"] = _cell(ev["noalign"]["stages"][final_key(ev["noalign"])])
         if ev["scratch"]:
             s["scratch_final"] = _cell(ev["scratch"]["stages"][final_key(ev["scratch"])])
-        s["reduction_pct"] = {k: _r(v["mean_pct"], 2) for k, v in ev["reductions"].items()}
+        s["reduction_pct"] = {k: _r(v["mean_pct"], 2) for k, v in ev["reductions"].items()
+                              if not k.startswith("unaligned_vs_scratch")}  # that one: tables.md only
         summary[arch] = s
         ablation[arch] = {k: {"rmse_mean": _r(v["rmse_pct"]["mean"]), "rmse_sd": _r(v["rmse_pct"]["sd"]),
                               "updates": _r(v["updates"]["mean"], 2)} for k, v in ev["ablation"].items()}

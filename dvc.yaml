@@ -28,7 +28,8 @@ stages:
       - ingest.nonan
     outs:
       - ${data.interim_nonan}
-    metrics:
+      # the per-participant ingestion report (~1000 values): an out, not a metric, so that a bare
+      # `dvc metrics show` stays readable (issue 8); `dvc diff` / git diff still show its changes
       - metrics/ingest_nonan.json:
           cache: false
           persist: true               # a failed run leaves the committed file in place
@@ -87,7 +88,7 @@ stages:
       - pretrain
     outs:
       - ${pretrain.models_dir}/${item.arch}.pt
-    metrics:
+      # Table S2 with per-participant detail: an out; its group figures are in metrics/summary.json
       - ${pretrain.metrics_dir}/${item.arch}.json:
           cache: false
           persist: true               # a failed run leaves the committed file in place
@@ -120,7 +121,8 @@ stages:
       - metrics
       - windows
       - baseline
-    metrics:
+    outs:
+      # per participant and per condition: an out; its group figures are in metrics/summary.json
       - ${baseline.output}:
           cache: false
           persist: true               # a failed run leaves the committed file in place

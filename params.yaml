@@ -338,6 +338,10 @@ baseline:
   output: metrics/baseline.json
 
 
+# The study's tables and metrics (gaittools.evaluate, stage evaluate).
+evaluate:
+  study_dir: data/study          # <arch>/results.json and cycles.parquet of stage study@<arch>
+
 # Rerun recordings (gaittools.viz): `rerun data/viz/S01.rrd`.
 viz:
   arch: transformer            # whose replay logs are recorded
@@ -352,7 +356,7 @@ figures:
 
 # Real-time replay: concurrent 100 Hz inference and Stage 2 adaptation (gaittools.runtime, stage timing).
 timing:
-  duration_s: 60.0             # post-calibration seconds replayed per participant; null: the whole replay (as the paper)
+  duration_s: 30.0             # post-calibration seconds replayed per participant (3000 paced samples); null: the whole replay (as the paper)
   warmup_s: 2.0                # samples stepped and discarded before the measured replay
   pacing: true                 # real 100 Hz pacing (false: as fast as possible)
   backends: [numpy]            # numpy (fastest, measured) | torch (eager) | torchscript (frozen prefix) | window; each ~1 min per participant

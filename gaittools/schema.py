@@ -346,6 +346,10 @@ class Baseline(_Section):
     output: str
 
 
+class Evaluate(_Section):
+    study_dir: str
+
+
 class Viz(_Section):
     model_config = ConfigDict(extra="allow", frozen=True)
     arch: Literal["lstm", "tcn", "transformer"]
@@ -391,6 +395,7 @@ class Params(_Section):
     personalize: Personalize
     study: Study = Study()
     baseline: Baseline
+    evaluate: Evaluate
     viz: Viz
     figures: Figures
     timing: Timing = Timing()

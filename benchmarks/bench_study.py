@@ -83,7 +83,7 @@ def main() -> None:
         P = len(pids)
         s1_cpu = sum(P * len(G.stage1_groups(p, m)) * (e_max * ep[m] + n_ep * t_score)
                      for (_, m) in sorted({(v.inputs, v.method) for v in vs}))
-        s2_unit = sum(P * (len(G.stage2_candidates(p, v.policy)) * rep_t[v.policy] + t_prefix * len(p["stage2"]["grid"]["lr"]))
+        s2_unit = sum(P * (len(G.stage2_candidates(p, v.policy)) * rep_t[v.policy] + t_prefix)
                       for v in vs if v.policy != "none")
         fin = sum(P * (rep_t.get(v.policy, 0.0) + 2 * t_score + 0.5) for v in vs)
         for case, k in (("best", 1), ("worst", max(P - 1, 1))):

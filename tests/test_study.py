@@ -273,3 +273,19 @@ def test_stage_writes_the_contract_files_byte_identically(tiny_study_inputs, tmp
     assert digests[0].keys() == digests[1].keys()
     differ = [k for k in digests[0] if digests[0][k] != digests[1][k]]
     assert not differ, f"not byte-identical: {differ}"
+
+
+def test_an_interrupted_study_keeps_its_finished_runs(tiny_study_inputs, tmp_path, monkeypatch):
+    from gaittools.study import runs
+
+    exo, model, rotations, params = _main_only(tiny_study_inputs)
+
+    def interrupted(inputs, payload):
+        raise KeyboardInterrupt
+
+    monkeypatch.setitem(runs.RUNS, "stage2", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_study(exo, model, rotations, params=params, cache_dir=tmp_path / "cache")
+    monkeypatch.undo()
+    again = run_study(exo, model, rotations, params=params, cache_dir=tmp_path / "cache")
+    assert again["runs_computed"]["stage1"] == 0 and again["runs_computed"]["stage2_tasks"] > 0

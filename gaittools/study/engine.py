@@ -206,7 +206,7 @@ def run_study(exo: pd.DataFrame, pretrained: torch.nn.Module, rotations: Mapping
                     if hit is not None:
                         s2_res[kh] = hit["meta"]
                         continue
-                    gk = key_hash(["stage2-group", k1, ep, v.policy, c["lr"]])
+                    gk = key_hash(["stage2-group", k1, ep, v.policy])  # one frozen-prefix cache per task
                     grp = groups2.setdefault(gk, {"payload": {
                         "kind": "stage2", "frame": fid, "model": mid, "stage1": (v.inputs, v.method, q, gi, ep),
                         "l_ref": l_ref, "stage2": s2set, "seed": key["seed"], "candidates": []}, "keys": {}})

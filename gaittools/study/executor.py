@@ -85,20 +85,21 @@ def _run_pool(fn, tasks, *, inputs, on_result, n_jobs, bar) -> None:
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(n_jobs, len(tasks)), mp_context=ctx, initializer=_init_worker,
-                             initargs=(inputs,)) as pool:
+    pool = ProcessPoolExecutor(max_workers=min(n_jobs, len(tasks)), mp_context=ctx, initializer=_init_worker,
+                               initargs=(inputs,))
+    ok = False
+    try:
         futures = {pool.submit(_call, fn, payload): tid for tid, payload in tasks}
         pending = set(futures)
-        try:
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for f in sorted(done, key=lambda f: futures[f]):
-                    on_result(futures[f], f.result())
-                    bar.update(1)
-        except BaseException:
-            for f in pending:
-                f.cancel()
-            raise
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in sorted(done, key=lambda f: futures[f]):
+                on_result(futures[f], f.result())
+                bar.update(1)
+        ok = True
+    finally:
+        # on an error or an interrupt: drop the queued runs, do not wait for the ones in flight
+        pool.shutdown(wait=ok, cancel_futures=not ok)
 
 
 def _run_ray(fn, tasks, *, inputs, on_result, address, bar) -> None:

@@ -6,7 +6,8 @@ Usage: python benchmarks/bench_study.py [--params params.yaml] [--exo data/inter
 
 Measures, on one participant, one torch thread: a Stage 1 epoch (LwF and FT), scoring one Stage 1
 snapshot on the subsequent trials, the frozen-prefix cache and one Stage 2 replay per policy (the
-middle candidate: lr 1e-4, r 16, gamma 1). The projection multiplies them by the run counts of
+middle candidate: lr 1e-4, r 16, gamma 1; a conditional replay is priced as an every-cycle one, its
+upper bound and close to it after a full Stage 1). The projection multiplies them by the run counts of
 gaittools.study for the params' grids and variants and divides by n_jobs (study.n_jobs by default;
 perfect packing, so a lower bound). "best" assumes every fold of a participant selects the same
 Stage 1 configuration (the paper: all folds chose lambda 0.1), "worst" that the four folds in which a
@@ -78,14 +79,17 @@ def main() -> None:
             rep = Stage2Replay(policy=pol, gamma=1.0, lr=1e-4, r=16, alpha=32, seed=1).run(
                 s1, ev, l_ref=cal.l_ref_[a.epochs], prefix=h)
             rep_t[pol], upd[pol] = rep.replay_time_s_, rep.update_count_
+        # a calibrated model triggers the conditional policy on most cycles (the paper: 83 of 88); a
+        # few-epoch model far less, so the projection prices a conditional replay as an every-cycle one
+        cost = {**rep_t, "conditional": max(rep_t["conditional"], rep_t["every_cycle"])}
         n_ep = len(p["stage1"]["grid"]["epochs"])
         e_max = max(p["stage1"]["grid"]["epochs"])
         P = len(pids)
         s1_cpu = sum(P * len(G.stage1_groups(p, m)) * (e_max * ep[m] + n_ep * t_score)
                      for (_, m) in sorted({(v.inputs, v.method) for v in vs}))
-        s2_unit = sum(P * (len(G.stage2_candidates(p, v.policy)) * rep_t[v.policy] + t_prefix)
+        s2_unit = sum(P * (len(G.stage2_candidates(p, v.policy)) * cost[v.policy] + t_prefix)
                       for v in vs if v.policy != "none")
-        fin = sum(P * (rep_t.get(v.policy, 0.0) + 2 * t_score + 0.5) for v in vs)
+        fin = sum(P * (cost.get(v.policy, 0.0) + 2 * t_score + 0.5) for v in vs)
         for case, k in (("best", 1), ("worst", max(P - 1, 1))):
             total[case] += (s1_cpu + k * s2_unit + fin) / n_jobs
         print(f"{arch}: Stage 1 epoch LwF {ep['lwf']:.2f} s, FT {ep['ft']:.2f} s; score a snapshot {t_score:.2f} s; "

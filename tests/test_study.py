@@ -195,7 +195,7 @@ def test_results_do_not_depend_on_n_jobs(tiny_study_inputs, tmp_path):
 def test_results_are_identical_on_a_local_ray(tiny_study_inputs, tmp_path):
     """``PYTHONPATH=$PWD python -m pytest -m ray tests/test_study.py`` (about a minute: Ray starts)."""
     ray = pytest.importorskip("ray")
-    import psutil
+    psutil = pytest.importorskip("psutil")
 
     exo, model, rotations, params = _main_only(tiny_study_inputs)
     local = run_study(exo, model, rotations, params=params, cache_dir=tmp_path / "local")

@@ -289,3 +289,16 @@ def test_an_interrupted_study_keeps_its_finished_runs(tiny_study_inputs, tmp_pat
     monkeypatch.undo()
     again = run_study(exo, model, rotations, params=params, cache_dir=tmp_path / "cache")
     assert again["runs_computed"]["stage1"] == 0 and again["runs_computed"]["stage2_tasks"] > 0
+
+
+@pytest.mark.ray
+def test_ray_executor_starts_and_stops_its_own_local_ray(monkeypatch):
+    ray = pytest.importorskip("ray")
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    assert not ray.is_initialized()
+    got = {}
+    square = lambda inputs, payload: inputs["k"] * payload["x"] ** 2  # noqa: E731 (pickled by value)
+    run_all(square, [(f"t{i}", {"x": i}) for i in range(6)], inputs={"k": 3}, executor="ray",
+            on_result=lambda tid, r: got.__setitem__(tid, r), progress=False)
+    assert got == {f"t{i}": 3 * i * i for i in range(6)}
+    assert not ray.is_initialized()

@@ -110,10 +110,10 @@ def _run_ray(fn, tasks, *, inputs, on_result, address, bar) -> None:
     addr = address or os.environ.get("RAY_ADDRESS") or None
     started = not ray.is_initialized()
     if started:
-        kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
-        if addr is None:  # a local Ray for this run: one CPU per core of the machine
-            kw["num_cpus"] = os.cpu_count() or 1
-        ray.init(address=addr, **kw)
+        if addr is None:  # a local Ray for this run: one CPU per core of the machine, shut down after
+            ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False, log_to_driver=False)
+        else:  # an existing cluster (its nodes need this gaittools installed); only disconnected after
+            ray.init(address=addr)
     try:
         remote = ray.remote(num_cpus=1)(_ray_call)
         ref_inputs = ray.put(dict(inputs))

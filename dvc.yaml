@@ -160,7 +160,10 @@ stages:
       - stage1
       - stage2
       - personalize
-      - study
+      # what the results depend on; study.executor / n_jobs / ray_address / cache_dir / progress
+      # change how the runs execute, never their bytes, so they are not stage params
+      - study.variants
+      - study.scratch_method
     outs:
       - data/study/${item.arch}
       - data/runs/personalize/${item.arch}

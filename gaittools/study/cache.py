@@ -66,8 +66,9 @@ class Cache:
         d = self.root / kind / h[:2]
         return d / f"{h}.json", d / f"{h}.pt"
 
-    def get(self, kind: str, h: str) -> dict[str, Any] | None:
-        """The stored result ``{"meta": …, "tensors": {…}}``, or None when absent or unreadable."""
+    def get(self, kind: str, h: str, *, tensors: bool = True) -> dict[str, Any] | None:
+        """The stored result ``{"meta": …, "tensors": {…}}`` (``tensors=False``: the JSON part only, the
+        tensor file only checked to exist), or None when absent or unreadable."""
         if self.root is None:
             return None
         js, pt = self._paths(kind, h)
@@ -75,10 +76,13 @@ class Cache:
             return None
         try:
             doc = json.loads(js.read_text())
-            tensors = torch.load(pt, map_location="cpu", weights_only=True) if doc.get("has_tensors") else {}
+            if doc.get("has_tensors") and not pt.is_file():
+                return None
+            want = tensors and doc.get("has_tensors")
+            data = torch.load(pt, map_location="cpu", weights_only=True) if want else {}
         except Exception:  # a damaged entry is recomputed, never trusted
             return None
-        return {"meta": doc["meta"], "tensors": tensors}
+        return {"meta": doc["meta"], "tensors": data}
 
     def put(self, kind: str, h: str, result: dict[str, Any], *, key: Any = None) -> None:
         if self.root is None:

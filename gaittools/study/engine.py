@@ -133,7 +133,7 @@ def run_study(exo: pd.DataFrame, pretrained: torch.nn.Module, rotations: Mapping
                        "seed": derive_seed(seed, "stage1", inp, pid)}
                 h = key_hash(key)
                 s1_key[(inp, method, pid, gi)] = h
-                hit = cache.get("stage1", h)
+                hit = cache.get("stage1", h, tensors=False)
                 if hit is not None:
                     s1_meta[(inp, method, pid, gi)] = hit["meta"]
                 elif h not in task_keys:
@@ -147,7 +147,7 @@ def run_study(exo: pd.DataFrame, pretrained: torch.nn.Module, rotations: Mapping
     exec_phase("stage 1", tasks, got_s1)
     for k, h in s1_key.items():
         if k not in s1_meta:
-            hit = cache.get("stage1", h)
+            hit = cache.get("stage1", h, tensors=False)
             if hit is None:  # pragma: no cover - the phase above wrote it
                 raise StudyError(f"study cache: stage 1 result {h} missing after its run")
             s1_meta[k] = hit["meta"]

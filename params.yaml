@@ -293,6 +293,7 @@ stage1:
   batch_size: 64               # windows per step (all windows of the trial, stride 1, seeded order)
   dropout: true                # student in train() mode; teacher and L_ref in eval() mode
   sequence_training: true      # models with an exact sequence form (TCN): one pass over the trial per minibatch (gaittools.stage1)
+  eval_batch_size: 256         # windows per eval forward (teacher, L_ref, LOSO scoring): the LSTM runs ~30 % faster than at 1024 on one thread
   grid:                        # the paper's LOSO candidates (one training per (lr, lambda), epochs nested)
     lr: [5.0e-5, 1.0e-4, 2.0e-4]
     lwf_lambda: [0.1, 0.2, 0.4, 0.8]
@@ -306,6 +307,7 @@ stage2:
   r: 16
   alpha: 32
   batch_size: 64               # windows per step of the one-epoch update (current + previous cycle)
+  prefix_batch_size: 256       # windows per forward of the frozen-prefix cache (as stage1.eval_batch_size)
   grid:                        # the paper's LOSO candidates
     lr: [5.0e-5, 1.0e-4, 2.0e-4]
     lora: [[4, 8], [8, 16], [16, 32]]   # (r, alpha)

@@ -51,7 +51,10 @@ def main() -> None:
     frame = exo[exo["participant"] == pid].reset_index(drop=True)
     calib, ev = calibration_dataset(frame), evaluation_dataset(frame)
     vs = G.variants(p)
-    s1cfg = {k: p["stage1"][k] for k in ("batch_size", "dropout", "sequence_training") if k in p["stage1"]}
+    s1cfg = {k: p["stage1"][k] for k in ("batch_size", "dropout", "sequence_training", "eval_batch_size")
+             if p["stage1"].get(k) is not None}
+    ebs = int(p["stage1"].get("eval_batch_size") or 1024)
+    pbs = int(p["stage2"].get("prefix_batch_size") or 1024)
     total = {"best": 0.0, "worst": 0.0}
     print(f"{len(pids)} participants; {pid}: {len(calib)} calibration windows, {len(ev)} evaluated windows; "
           f"variants {[v.name for v in vs]}; grids {G.grid_sizes(p)}; n_jobs {n_jobs}")
@@ -69,14 +72,14 @@ def main() -> None:
             ep[method] = cal.train_time_s_ / a.epochs
         s1 = cal.model_at(a.epochs)
         t0 = time.perf_counter()
-        predict_dataset(s1, ev)
+        predict_dataset(s1, ev, batch_size=ebs)
         t_score = time.perf_counter() - t0
         t0 = time.perf_counter()
-        h = prefix_cache(s1, ev)
+        h = prefix_cache(s1, ev, batch_size=pbs)
         t_prefix = time.perf_counter() - t0
         rep_t, upd = {}, {}
         for pol in ("conditional", "every_cycle", "every_2_cycles"):
-            rep = Stage2Replay(policy=pol, gamma=1.0, lr=1e-4, r=16, alpha=32, seed=1).run(
+            rep = Stage2Replay(policy=pol, gamma=1.0, lr=1e-4, r=16, alpha=32, seed=1, prefix_batch_size=pbs).run(
                 s1, ev, l_ref=cal.l_ref_[a.epochs], prefix=h)
             rep_t[pol], upd[pol] = rep.replay_time_s_, rep.update_count_
         # a calibrated model triggers the conditional policy on most cycles (the paper: 83 of 88); a

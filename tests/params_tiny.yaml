@@ -290,6 +290,7 @@ stage1:
   batch_size: 64
   dropout: true
   sequence_training: true      # models with an exact sequence form (TCN): one pass over the trial per minibatch (gaittools.stage1)
+  eval_batch_size: 256         # windows per eval forward (teacher, L_ref, LOSO scoring): the LSTM runs ~30 % faster than at 1024 on one thread
   grid:
     lr: [1.0e-3]
     lwf_lambda: [0.1]
@@ -303,6 +304,7 @@ stage2:
   r: 4
   alpha: 8
   batch_size: 64
+  prefix_batch_size: 256       # windows per forward of the frozen-prefix cache (as stage1.eval_batch_size)
   grid:
     lr: [1.0e-3]
     lora: [[4, 8]]

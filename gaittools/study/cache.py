@@ -25,7 +25,7 @@ import torch
 
 from gaittools._atomic import save_torch, write_json
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 def canonical(obj: Any) -> str:

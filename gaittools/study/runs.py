@@ -107,7 +107,7 @@ def stage1_run(inputs: Mapping[str, Any], p: Mapping[str, Any]) -> dict[str, Any
     snaps = {}
     for e in cal.epochs_:
         m = cal.model_at(e)
-        pred = predict_dataset(m, ev)
+        pred = predict_dataset(m, ev, batch_size=int(p["stage1"].get("eval_batch_size") or 1024))
         rm = _cycle_rmse_pct(pred=pred, target=tgt, codes=codes, n_cycles=n_cycles)
         per[str(e)] = {"l_ref": float(cal.l_ref_[e]), "rmse_pct": float(np.mean(rm)), "n_cycles": n_cycles}
         snaps[str(e)] = {k: v.clone() for k, v in cal.snapshots_[e].items()}

@@ -32,7 +32,7 @@ def main(argv: list[str]) -> int:
     arch = viz["arch"]
     runs = RUNS / arch
     if not runs.is_dir():
-        raise FileNotFoundError(f"no replay logs under {runs} (viz.arch = {arch!r}; run `dvc repro personalize@{arch}`)")
+        raise FileNotFoundError(f"no replay logs under {runs} (viz.arch = {arch!r}; run `dvc repro study@{arch}`)")
     exo = pd.read_parquet(params["data"]["interim_exo"])
     rotations = dict(json.loads(Path(params["align"]["output"]).read_text())["participants"])
     manifest: dict[str, dict] = {}

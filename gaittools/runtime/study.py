@@ -70,7 +70,7 @@ def participants_of(runs_dir: str | Path, arch: str) -> list[str]:
     """The participant folders of ``<runs_dir>/<arch>/`` that hold a run."""
     d = Path(runs_dir) / arch
     if not d.is_dir():
-        raise ReplayError(f"{d}: no personalization runs for {arch} (run the personalize stage first)")
+        raise ReplayError(f"{d}: no personalization runs for {arch} (run `dvc repro study@{arch}` first)")
     pids = sorted(p.name for p in d.iterdir() if (p / "run.json").is_file())
     if not pids:
         raise ReplayError(f"{d}: no participant run folder (with run.json)")

@@ -524,6 +524,27 @@ def _hp(x: Any) -> str:
     return str(x)
 
 
+def _fmt_values(values: Sequence[Any]) -> str:
+    return "{" + ", ".join(f"({v[0]}, {_hp(v[1])})" if isinstance(v, (list, tuple)) else _hp(v) for v in values) + "}"
+
+
+def _grid_lines(results: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The candidate grids the study searched (one line when every architecture used the same)."""
+    grids = {a: r.get("grids") for a, r in results.items()}
+    if not any(grids.values()):
+        return []
+    lines = []
+    for g in {json.dumps(v, sort_keys=True): v for v in grids.values() if v}.values():
+        who = [ARCH_LABELS.get(a, a) for a, v in grids.items() if v == g]
+        s1, s2, n = g["stage1"], g["stage2"], g.get("sizes", {})
+        lines.append(f"Candidates searched ({', '.join(who)}): Stage 1 lr {_fmt_values(s1['lr'])} × λ "
+                     f"{_fmt_values(s1['lwf_lambda'])} × epochs {_fmt_values(s1['epochs'])} "
+                     f"({n.get('stage1_lwf', '?')} LwF / {n.get('stage1_ft', '?')} FT candidates); Stage 2 lr "
+                     f"{_fmt_values(s2['lr'])} × (r, α) {_fmt_values(s2['lora'])} × γ {_fmt_values(s2['gamma'])} "
+                     f"({n.get('stage2_conditional', '?')} conditional candidates).")
+    return lines + [""]
+
+
 def tables_markdown(evals: Mapping[str, Mapping[str, Any]], results: Mapping[str, Mapping[str, Any]],
                     cycles: Mapping[str, pd.DataFrame]) -> str:
     """Every table of the paper's Results (and the study's controls) as Markdown."""
@@ -549,6 +570,7 @@ def tables_markdown(evals: Mapping[str, Mapping[str, Any]], results: Mapping[str
           "Each fold holds one participant out; its configuration is selected on the other participants "
           "(Stage 1 by their mean Stage 1 RMSE, Stage 2 by their mean prequential RMSE). Scores: %GC. "
           f"Every variant's folds: `{SELECTION_FILE}`.", ""]
+    L += _grid_lines(results)
     rows = []
     for a in archs:
         r = results[a]

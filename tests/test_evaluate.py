@@ -487,3 +487,20 @@ def test_conditions_metrics_are_participant_means_per_condition(study):
                 v = [parts[p]["per_condition"][c][s] for p in PIDS if c in parts[p]["per_condition"]]
                 assert cond[a][c][s]["mean"] == pytest.approx(np.mean(v), abs=1e-4)
                 assert cond[a][c][s]["sd"] == pytest.approx(np.std(v, ddof=1), abs=1e-4)
+
+
+def test_tables_name_the_candidate_grids_the_study_searched(tmp_path):
+    from gaittools.study.grid import searched_grids
+
+    params = {"stage1": {"grid": {"lr": [1e-4], "lwf_lambda": [0.1, 0.4], "epochs": [10, 5]}},
+              "stage2": {"grid": {"lr": [1e-4, 2e-4], "lora": [[8, 16]], "gamma": [1, 2]}}}
+    grids = searched_grids(params)
+    assert grids["sizes"]["stage1_lwf"] == 4 and grids["sizes"]["stage1_ft"] == 2
+    assert grids["sizes"]["stage2_conditional"] == 4 and grids["stage1"]["epochs"] == [5, 10]
+    results = {a: {**make_results(a, i), "grids": grids} for i, a in enumerate(ARCHS)}
+    root = tmp_path
+    write_fixture(root, results)
+    md = _evaluate(root, results)["metrics/tables.md"]
+    line = next(x for x in md.splitlines() if x.startswith("Candidates searched"))
+    assert "LSTM, TCN, Transformer" in line and "λ {0.1, 0.4}" in line and "epochs {5, 10}" in line
+    assert "(8, 16)" in line and "4 LwF / 2 FT" in line and "4 conditional" in line

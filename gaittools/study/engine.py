@@ -315,7 +315,8 @@ def run_study(exo: pd.DataFrame, pretrained: torch.nn.Module, rotations: Mapping
     cycles["in_force_from"] = cycles["in_force_from"].astype(np.int64)
     cycles["triggered"] = cycles["triggered"].astype(bool)
     cycles = cycles[list(CYCLES_COLUMNS)]
-    results = {"arch": arch, "main": G.main_variant_name(params), "variants": out_variants}
+    results = {"arch": arch, "main": G.main_variant_name(params), "variants": out_variants,
+               "grids": G.searched_grids(params)}
     n_runs = {"stage1": len(tasks), "stage2_tasks": len(tasks2), "stage2_candidates": sum(
         len(g["keys"]) for g in groups2.values()), "final": len(tasks3)}
     return {"results": results, "cycles": cycles, "inputs": inputs, "selected": selected, "runs_computed": n_runs}

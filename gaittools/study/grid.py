@@ -115,6 +115,16 @@ def stage2_candidates(params: Mapping[str, Any], policy: str) -> list[dict[str, 
             for lr in g["lr"] for (r, a) in g["lora"] for gm in gammas]
 
 
+def searched_grids(params: Mapping[str, Any]) -> dict[str, Any]:
+    """The candidate values the LOSO searched (recorded in results.json, printed in tables.md)."""
+    g1, g2 = params["stage1"]["grid"], params["stage2"]["grid"]
+    return {"stage1": {"lr": [_plain(x) for x in g1["lr"]], "lwf_lambda": [_plain(x) for x in g1["lwf_lambda"]],
+                       "epochs": sorted({int(e) for e in g1["epochs"]})},
+            "stage2": {"lr": [_plain(x) for x in g2["lr"]], "lora": [[int(r), _plain(a)] for r, a in g2["lora"]],
+                       "gamma": [_plain(x) for x in g2["gamma"]]},
+            "sizes": grid_sizes(params)}
+
+
 def grid_sizes(params: Mapping[str, Any]) -> dict[str, int]:
     """Candidates per objective / policy (for the log and the docs)."""
     out = {f"stage1_{m}": len(stage1_candidates(params, m)) for m in METHODS}
@@ -124,4 +134,4 @@ def grid_sizes(params: Mapping[str, Any]) -> dict[str, int]:
 
 
 __all__ = ["INPUTS", "METHODS", "POLICIES", "GridError", "Variant", "grid_sizes", "main_variant_name",
-           "stage1_candidates", "stage1_groups", "stage2_candidates", "variants"]
+           "searched_grids", "stage1_candidates", "stage1_groups", "stage2_candidates", "variants"]

@@ -96,9 +96,6 @@ simulate:
     cycle_s_mean: 1.45          # cohort mean of the participant means (re-centred after the draws)
     cycle_s_between_sd: 0.17
     cycle_s_range: [1.15, 1.80]
-    cycle_cv: 0.09
-    cycle_rho: 0.5
-    stance_fraction: [0.57, 0.63]
     heel_off_fraction: [0.40, 0.48]
     stride_length_m: [0.70, 0.85]  # 8-10 complete cycles on the walkway
     pitch_scale_sd: 0.08
@@ -115,19 +112,47 @@ simulate:
     bounce_m: [0.01, 0.02]
     sway_m: [0.02, 0.04]
     speed_fluctuation: [0.03, 0.08]
-    cycle_scale_sd: 0.06
-    cycle_offset_sd_deg: 1.5
+    cycle_scale_sd: 0.03        # per-cycle range (log-SD) and offset of the whole profile, AR(1)
+    cycle_offset_sd_deg: 1.0
     cycle_process_rho: 0.5
-    stride_cv: 0.04
     static_sway_deg: 0.4        # postural sway of the thigh in the static trial (amplitude)
-    condition:                  # participant-specific change per condition (SDs of the draws)
+    severity: {S01: 0.9, S02: 0.0, S03: 0.5, S04: 0.6, S05: 0.25}  # 0 near-normal .. 1 severe (S01: FAC 3)
+    variability:                # per-cycle AR(1) draws, [near-normal, severe] interpolated by severity:
+      cycle_cv: [0.035, 0.06]   #   cycle duration (log-SD)
+      stance_sd: [0.015, 0.022] #   stance fraction (cycles) -> single-support CV 6.3-11.9 % (Oeken 2008)
+      ext_timing_sd: [0.02, 0.035]   # timing of peak extension beyond the stance change (cycles)
+      flex_timing_sd: [0.02, 0.035]  # timing of peak swing flexion (cycles)
+      ext_amp_cv: [0.037, 0.115]     # peak-extension amplitude (log-SD; Oeken: hip extension 3.7-11.5 %)
+      flex_amp_cv: [0.065, 0.118]    # peak-flexion amplitude (Oeken: knee flexion in swing 6.5-11.8 %)
+      stride_cv: [0.11, 0.16]        # stride length (log-SD of a smooth AR(1): measured CV 7.5-12.5 %, Oeken step length)
+      ds_sd: 0.01               # each double-support fraction (cycles)
+      rho: 0.7                  # lag-1 correlation: a slow drift, not white noise
+    asymmetry:                  # paretic/non-paretic swing ratio = 1 + severity * gain + N(0, sd) (Patterson 2008)
+      swing_ratio_gain: [0.2, 0.5]
+      swing_ratio_sd: 0.02
+      double_support: [0.18, 0.24]   # total double support (cycles) + severity * gain
+      double_support_gain: 0.08
+      ds_share: [0.4, 0.6]      # share of the first double support (after the paretic heel strike)
+    trial:                      # between trials
+      speed_sd: 0.06            # log-SD of the self-selected speed factor
+      speed_cadence_share: 0.5  # part of the speed change made by cadence (rest: stride length)
+      speed_range_exponent: 0.3 # thigh range ~ speed^0.3
+      speed_stance_slope: 0.03  # stance fraction change per unit log speed (faster: shorter stance)
+      adapt_trials: 1.5         # adaptation to the device: effect 1 - adapt * exp(-(k-1)/1.5) in trial k
+    condition:                  # PD/AIF change of the gait (NA: none), participant-specific: SDs of the draws
+      response: [0.6, 1.4]      # participant's responsiveness, multiplies every SD below
       duration_sd: 0.07         # log-SD of the cycle-duration factor
-      range_sd: 0.10            # log-SD of the pitch-range factor
-      warp_sd: 0.10
-      shape_sd_deg: 1.5
+      range_sd: 0.15            # log-SD of the pitch-range factor
+      warp_sd: 0.15
+      shape_sd_deg: 2.5
       stance_sd: 0.012
       circumduction_sd: 0.25    # log-SD
-      offset_sd_deg: 1.5
+      offset_sd_deg: 2.5
+      ext_shift_sd: 0.03        # timing of peak extension (cycles)
+      flex_shift_sd: 0.03       # timing of peak flexion (cycles)
+      ext_amp_sd: 0.2           # log-SD of the peak-extension amplitude
+      flex_amp_sd: 0.2          # log-SD of the peak-flexion amplitude
+      adapt: [0.2, 0.5]         # part of the effect not yet there in the condition's first trial
     fatigue_per_trial:          # linear drift over the session's walking trials (centred)
       duration: 0.006
       range: -0.006
@@ -150,6 +175,19 @@ simulate:
     fall_s: 0.03
     loading_peak: [0.15, 0.35]
     standing_load: [0.5, 0.7]
+    faults:                     # the paretic heel (drawn per strike; [near-normal, severe] by severity)
+      flat_prob: [0.05, 0.45]   # flat-foot contact: heel loads 20-50 ms late, weaker, slower
+      forefoot_prob: [0.0, 0.2] # forefoot contact: 40-80 ms late, much weaker (a weak heel: under threshold)
+      weak_forefoot_extra: 0.15 # more forefoot contacts on a weak heel (fsr.weak_heel)
+      heel_delay_s: [0.005, 0.02]
+      flat_delay_s: [0.02, 0.05]
+      forefoot_delay_s: [0.04, 0.08]
+      flat_level: [0.5, 0.8]    # load factor of the stance
+      forefoot_level: [0.05, 0.4]
+      slow_rise_factor: 4.0     # rise time x this on flat-foot and forefoot contacts
+      double_prob: [0.01, 0.05] # per cycle: heel re-contact after heel-off (an extra strike)
+      double_level: [0.5, 0.9]
+      double_s: [0.05, 0.1]
 
 ingest:
   nonan:                        # gaittools.ingest.nonan (GaitPrint CSVs → data/interim/nonan.parquet)
@@ -178,13 +216,16 @@ ingest:
     fsr_on_counts: 800          # heel FSR hysteresis: loaded at >= on, unloaded at <= off (ADC counts)
     fsr_off_counts: 600
     refractory_s: 0.4           # minimum time between heel strikes
-    hs_timing: crossing         # crossing (interpolated on-threshold crossing) | onset (rise leaves the baseline) | sample
+    hs_timing: onset            # onset (rise leaves the baseline: a slow, weak paretic heel does not lag) | crossing (interpolated on-threshold crossing) | sample
     onset_sigma: 5.0            # onset timing only: level = unloaded baseline + 5 noise SD,
     onset_max_s: 0.15           #   searched back at most 0.15 s from the on crossing
     trim_first: 1               # steady state: always drop the first / last cycle of a trial,
     trim_last: 1
     trim_extra: 1               # ... and up to 1 more at each end whose duration deviates from the
     trim_extra_deviation: 0.15  #     trial's median by more than 15 %
+    double_strike_max_fraction: 0.6     # FSR faults: a cycle < 0.6 x the trial's median is split by a doubled
+    double_strike_merge_tolerance: 0.25 #   strike (heel re-contact): merged when the pair lasts 1 +- 0.25 median
+    missed_strike_min_fraction: 1.6     # a cycle > 1.6 x median spans a missed strike: flagged, not retained
     plausibility:               # unit/scale checks of every trial before anything trains (gaittools.io.plausibility)
       enabled: true
       gyro_walk_p99_rad_s: [0.6, 20.0]  # p99 of |w| while walking (a thigh: 2-6 rad/s)

@@ -117,6 +117,9 @@ class IngestExo(_Section):
     trim_last: NonNegInt
     trim_extra: NonNegInt
     trim_extra_deviation: PosFloat
+    double_strike_max_fraction: Annotated[float, Field(gt=0, lt=1)] = 0.6
+    double_strike_merge_tolerance: Annotated[float, Field(gt=0, lt=1)] = 0.25
+    missed_strike_min_fraction: Annotated[float, Field(ge=1)] = 1.6
     plausibility: _Plausibility = _Plausibility()
 
     @model_validator(mode="after")

@@ -6,6 +6,7 @@ test session, and every test that needs data reads those files (never writes int
 
 from __future__ import annotations
 
+import os
 import random
 from pathlib import Path
 
@@ -15,7 +16,7 @@ import pytest
 from gaittools.params import load_params
 
 TESTS_DIR = Path(__file__).parent
-SHARED_DIR = TESTS_DIR.parent.parent / "shared"
+SHARED_DIR = Path(os.environ.get("GAITTOOLS_SHARED", TESTS_DIR.parent.parent / "shared"))  # a worktree: set it
 EXCERPT_DIR = SHARED_DIR / "data" / "gaitprint-excerpt"
 
 

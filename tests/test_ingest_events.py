@@ -11,6 +11,7 @@ from gaittools.ingest._events import (
     heel_strikes_from_contact,
     heel_strikes_from_fsr,
     hysteresis_state,
+    repair_fsr_strikes,
     steady_cycles,
     stride_headings_deg,
     turning_cycles,
@@ -164,3 +165,26 @@ def test_decimation():
     np.testing.assert_array_equal(decimate(x=np.arange(7), factor=2), [0, 2, 4, 6])
     with pytest.raises(ValueError, match="integer"):
         decimation_factor(source_rate_hz=200.0, target_rate_hz=120.0)
+
+
+def test_repair_merges_a_doubled_strike_and_flags_a_missed_one():
+    hs = np.cumsum(np.r_[0.0, np.full(10, 1.4)])            # 11 strikes, 10 cycles of 1.4 s
+    doubled = np.sort(np.r_[hs, hs[3] + 0.62])               # a heel re-contact in cycle 3
+    missed = np.delete(hs, 7)                                 # strike 7 never reached the threshold
+    both = np.sort(np.r_[missed, hs[3] + 0.62])
+    kw = dict(short_fraction=0.6, merge_tolerance=0.25, long_fraction=1.6)
+    kept, ok, counts = repair_fsr_strikes(hs_times_s=doubled, **kw)
+    np.testing.assert_allclose(kept, hs)
+    assert ok.all() and counts == {"double_strikes_removed": 1, "short_cycles_rejected": 0, "missed_strike_cycles": 0}
+    kept, ok, counts = repair_fsr_strikes(hs_times_s=both, **kw)
+    np.testing.assert_allclose(kept, missed)
+    assert counts["double_strikes_removed"] == 1 and counts["missed_strike_cycles"] == 1
+    assert np.flatnonzero(~ok).tolist() == [6]                # the cycle from strike 6 to strike 8
+    # a short cycle at the end cannot be merged: rejected, not merged into nothing
+    kept, ok, counts = repair_fsr_strikes(hs_times_s=np.r_[hs, hs[-1] + 0.5], **kw)
+    assert kept.size == hs.size + 1 and not ok[-1] and counts["short_cycles_rejected"] == 1
+    # ordinary variability (CV 8 %) is left alone
+    rng = np.random.default_rng(1)
+    natural = np.cumsum(np.r_[0.0, 1.4 * np.exp(rng.normal(0, 0.08, 30))])
+    kept, ok, counts = repair_fsr_strikes(hs_times_s=natural, **kw)
+    assert kept.size == natural.size and ok.all() and sum(counts.values()) == 0

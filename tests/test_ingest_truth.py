@@ -1,7 +1,11 @@
 """The ingestion recovers the simulator's own truth (tiny cohort, data/raw/truth files).
 
-- heel strikes from ``Contact RT`` (NONAN) and from the heel FSR (exo) match the simulated contact
-  instants within 20 ms for >= 98 % of cycles, and >= 98 % of the detected heel strikes are real;
+- heel strikes from ``Contact RT`` (NONAN) match the simulated contact instants within 20 ms for
+  >= 98 % of cycles, and >= 98 % of the detected heel strikes are real;
+- heel strikes from the heel FSR (exo) match the instant the FSR starts loading within 20 ms for
+  >= 98 % of the strikes the FSR saw (it loads 5-80 ms after the true contact: its stated error),
+  missed strikes (a heel under the threshold) leave flagged, unretained cycles, doubled strikes
+  (heel re-contacts) are removed, and ``report_`` counts every cycle it does not retain;
 - turning cycles are excluded (>= 95 %) and straight ones kept (>= 95 %).
 
 Detected heel-strike times are read back from the interim table itself (t − τ/τ̇ of a cycle's
@@ -78,11 +82,30 @@ def nonan_match(tiny_raw, tiny_interim, tiny_params):
     return _match(truth, _detected_cycles(tiny_interim["nonan"]))
 
 
+def _fsr_seen(raw_exo, truth: pd.DataFrame, on_counts: float) -> pd.DataFrame:
+    """Per truth cycle: whether the FSR reached the on threshold after the cycle's heel loading."""
+    seen = []
+    for (pid, trial), tc in truth.groupby(["participant", "trial"], sort=False):
+        log = pd.read_csv(raw_exo / pid / f"{trial}.csv", usecols=["t_ms", "fsr_heel"])
+        t, f = log["t_ms"].to_numpy() / 1000.0, log["fsr_heel"].to_numpy()
+        for on in tc["t_fsr_on_s"]:
+            seen.append(bool(f[(t >= on) & (t <= on + 0.25)].max() >= on_counts))
+    return truth.assign(seen=seen)
+
+
 @pytest.fixture(scope="module")
-def exo_match(tiny_raw, tiny_interim):
+def exo_truth(tiny_raw, tiny_params):
     truth = pd.read_parquet(tiny_raw["truth"] / "exo_cycles.parquet")
     assert len(truth) > 50
-    return _match(truth, _detected_cycles(tiny_interim["exo"]))
+    return _fsr_seen(tiny_raw["exo"], truth, tiny_params["ingest"]["exo"]["fsr_on_counts"])
+
+
+@pytest.fixture(scope="module")
+def exo_match(exo_truth, tiny_interim):
+    """Detections against the FSR's own loading onsets of the strikes it saw."""
+    seen = exo_truth[exo_truth["seen"]]
+    onset = seen.assign(t_hs_s=seen["t_fsr_on_s"], t_next_hs_s=seen["t_next_fsr_on_s"])
+    return _match(onset, _detected_cycles(tiny_interim["exo"]))
 
 
 def test_interim_tables_follow_the_schema(tiny_interim):
@@ -97,10 +120,45 @@ def test_contact_heel_strikes_match_the_truth(nonan_match):
     assert rows.loc[rows["matched"], "error_s"].max() <= 0.005 + 1e-9  # one 200 Hz sample
 
 
-def test_fsr_heel_strikes_match_the_truth(exo_match):
+def test_fsr_heel_strikes_match_the_fsr_onset_and_the_contact_within_the_fsr_error(exo_match, exo_truth):
     rows, precision = exo_match
     assert rows["matched"].mean() >= 0.98, rows.loc[~rows["matched"]].sort_values("error_s").tail()
     assert precision >= 0.98
+    # against the true contact: the FSR's own delay (<= 80 ms) plus the detector's tolerance
+    delay = (exo_truth["t_fsr_on_s"] - exo_truth["t_hs_s"]).to_numpy()
+    assert delay.min() >= 0.005 - 1e-9 and delay.max() <= 0.080 + 1e-9
+    assert set(exo_truth["contact"]) == {"heel", "flat", "forefoot"}
+
+
+def test_missed_fsr_strikes_leave_flagged_cycles(exo_truth, tiny_interim):
+    frame = tiny_interim["exo"]
+    missed = exo_truth[~exo_truth["seen"]]
+    assert len(missed) >= 1, "the tiny cohort's weak heel (S04) should miss at least one strike"
+    for _, row in missed.iterrows():
+        tr = frame[(frame["participant"] == row["participant"]) & (frame["trial"] == row["trial"])]
+        at = tr.iloc[int(np.searchsorted(tr["time_s"].to_numpy(), row["t_hs_s"] + 0.05))]
+        assert not bool(at["retained"]), row.to_dict()           # the cycle spanning it is not retained
+        assert not bool(at["hs"])
+
+
+def test_doubled_fsr_strikes_are_removed(exo_truth, tiny_interim):
+    detected = _detected_cycles(tiny_interim["exo"])
+    doubled = exo_truth[exo_truth["fsr_double"] & exo_truth["seen"]]
+    assert len(doubled) >= 1, "the tiny cohort should contain a heel re-contact"
+    for _, row in doubled.iterrows():
+        d = detected[(detected["participant"] == row["participant"]) & (detected["trial"] == row["trial"])]
+        inside = (d["t_hs_s"] > row["t_fsr_on_s"] + 0.2) & (d["t_hs_s"] < row["t_next_fsr_on_s"] - 0.2)
+        assert not inside.any(), row.to_dict()
+
+
+def test_ingestion_counts_every_cycle_it_drops(tiny_raw, tiny_params):
+    from gaittools.ingest import ExoIngestion
+    from gaittools.ingest._config import constructor_kwargs
+
+    ing = ExoIngestion(**constructor_kwargs(tiny_params["ingest"]["exo"], ExoIngestion, "ingest.exo"))
+    r = ing.ingest(tiny_raw["exo"]).report_
+    assert r["cycles"] - r["retained_cycles"] == sum(r["dropped_cycles"].values())
+    assert r["dropped_cycles"]["missed_strike"] >= 1 and r["double_strikes_removed"] >= 1
 
 
 def test_turning_cycles_excluded_and_straight_kept(nonan_match):

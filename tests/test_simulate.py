@@ -112,8 +112,17 @@ def test_truth_tables_have_the_documented_schema_and_consecutive_cycles(tiny_raw
     exo = pd.read_parquet(tiny_raw["truth"] / "exo_cycles.parquet")
     assert list(nonan.columns) == ["participant", "trial", "cycle", "t_hs_s", "t_next_hs_s", "t_toe_off_s",
                                    "heading_deg", "heading_change_deg", "turning"]
-    assert list(exo.columns) == ["participant", "trial", "condition", "cycle", "t_hs_s", "t_next_hs_s", "t_toe_off_s"]
+    assert list(exo.columns) == ["participant", "trial", "condition", "cycle", "t_hs_s", "t_next_hs_s", "t_toe_off_s",
+                                 "t_contra_toe_off_s", "t_contra_hs_s", "t_fsr_on_s", "t_next_fsr_on_s", "contact",
+                                 "contact_load", "next_contact_load", "fsr_double", "stride_m"]
     assert nonan["turning"].dtype == bool and nonan["cycle"].dtype == np.int32
+    assert exo["fsr_double"].dtype == bool and set(exo["contact"]) <= {"heel", "flat", "forefoot"}
+    # the FSR loads 5-80 ms after the true contact; the contralateral leg's events lie inside the cycle
+    delay = exo["t_fsr_on_s"] - exo["t_hs_s"]
+    assert delay.between(0.005 - 1e-9, 0.08 + 1e-9).all()
+    assert (exo["t_hs_s"] < exo["t_contra_toe_off_s"]).all()
+    assert (exo["t_contra_toe_off_s"] < exo["t_contra_hs_s"]).all()
+    assert (exo["t_contra_hs_s"] < exo["t_toe_off_s"]).all()
     for frame in (nonan, exo):
         for _, g in frame.groupby(["participant", "trial"]):
             assert np.array_equal(g["cycle"].to_numpy(), np.arange(len(g)))
@@ -169,21 +178,28 @@ def test_heel_trajectory_follows_the_track_turns(tiny_raw):
     assert tc.size > 20 and np.median(tc) > 4.0  # a bend of radius 12 m turns ~6-7° per stride
 
 
-def test_fsr_rises_at_the_true_heel_strikes_and_is_unloaded_in_swing(tiny_raw):
+def test_fsr_rises_at_its_own_contact_onset_and_is_unloaded_in_swing(tiny_raw):
+    """The FSR is unloaded before each strike's (late) heel loading and loaded after it when the heel
+    loads fully; in swing it is unloaded except in a cycle with a heel re-contact (a doubled strike)."""
     truth = pd.read_parquet(tiny_raw["truth"] / "exo_cycles.parquet")
+    n_full, n_double = 0, 0
     for (pid, trial), g in truth.groupby(["participant", "trial"]):
         log = pd.read_csv(tiny_raw["exo"] / pid / f"{trial}.csv", usecols=["t_ms", "fsr_heel"])
         t = log["t_ms"].to_numpy() / 1000.0
         fsr = log["fsr_heel"].to_numpy()
-        hs = np.append(g["t_hs_s"].to_numpy(), g["t_next_hs_s"].to_numpy()[-1])
-        after = np.searchsorted(t, hs + 0.02)      # 20 ms after each strike: loaded
-        before = np.searchsorted(t, hs) - 1        # the sample before: still unloaded (swing)
-        assert np.all(fsr[after] >= 1200), (pid, trial, fsr[after])
+        on = np.append(g["t_fsr_on_s"].to_numpy(), g["t_next_fsr_on_s"].to_numpy()[-1])
+        full = np.append(g["contact"].to_numpy() == "heel", False)
+        before = np.searchsorted(t, on) - 1        # the sample before the heel loads: unloaded
         assert np.all(fsr[before] <= 600), (pid, trial, fsr[before])
-        for to, nxt in zip(g["t_toe_off_s"], g["t_next_hs_s"]):
-            swing = (t >= to) & (t < nxt - 0.01)
-            assert fsr[swing].max() <= 500
+        after = np.searchsorted(t, on[full] + 0.02)  # 20 ms into a heel-first loading: loaded
+        assert np.all(fsr[after] >= 1200), (pid, trial, fsr[after])
+        n_full += int(full.sum())
+        for to, nxt, dbl in zip(g["t_toe_off_s"], g["t_next_hs_s"], g["fsr_double"]):
+            swing = (t >= to + 0.12) & (t < nxt - 0.01)
+            assert fsr[swing].max() <= 500 or dbl
+            n_double += int(dbl)
         assert fsr[0] > 800 and fsr[-1] > 800  # quiet standing at both ends
+    assert n_full > 20
 
 
 def test_mounting_truth_is_the_rotation_the_data_were_made_with(tiny_raw, tiny_params):

@@ -202,3 +202,50 @@ def steady_cycles(
     keep[:lo] = False
     keep[hi:] = False
     return keep
+
+
+def repair_fsr_strikes(
+    *,
+    hs_times_s: np.ndarray,
+    short_fraction: float,
+    merge_tolerance: float,
+    long_fraction: float,
+) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """Doubled and missed heel strikes of a trial's FSR detections: (kept HS times, cycle ok, counts).
+
+    With m the median cycle duration of the trial (faults are rare, so m is the typical cycle):
+
+    - a doubled strike (a heel re-contact between two real ones) splits a cycle into two short
+      ones: an interior strike whose cycle before or after is shorter than ``short_fraction`` · m
+      and whose two cycles together last m within ``merge_tolerance`` · m is removed (the two
+      cycles are merged into the real one), the best-fitting first, until none is left;
+    - a short cycle that cannot be merged is rejected (ok False);
+    - a missed strike (a heel that never reached the on threshold) leaves a cycle spanning two: a
+      cycle longer than ``long_fraction`` · m is flagged (ok False): it is not split, because the
+      lost strike's time is unknown.
+
+    ``counts``: ``double_strikes_removed``, ``short_cycles_rejected``, ``missed_strike_cycles``.
+    """
+    hs = np.asarray(hs_times_s, dtype=np.float64).copy()
+    counts = {"double_strikes_removed": 0, "short_cycles_rejected": 0, "missed_strike_cycles": 0}
+    if hs.size < 3:
+        return hs, np.ones(max(hs.size - 1, 0), dtype=bool), counts
+    m = float(np.median(np.diff(hs)))
+    while hs.size >= 3:
+        d = np.diff(hs)
+        short = d < short_fraction * m
+        if not short.any():
+            break
+        pair = d[:-1] + d[1:]                     # interior strike i+1 between cycles i and i+1
+        fits = (short[:-1] | short[1:]) & (np.abs(pair - m) <= merge_tolerance * m)
+        if not fits.any():
+            break
+        i = int(np.argmin(np.where(fits, np.abs(pair - m), np.inf)))
+        hs = np.delete(hs, i + 1)
+        counts["double_strikes_removed"] += 1
+    d = np.diff(hs)
+    short = d < short_fraction * m
+    long_ = d > long_fraction * m
+    counts["short_cycles_rejected"] = int(short.sum())
+    counts["missed_strike_cycles"] = int(long_.sum())
+    return hs, ~(short | long_), counts

@@ -14,6 +14,11 @@ Per participant (row of ``participants.csv``, :func:`gaittools.io.read_exo_parti
   period (``refractory_s``); the HS time is the onset of the rise from the unloaded baseline
   (``hs_timing: onset``), the interpolated crossing of the on threshold (``crossing``) or the first
   loaded sample (``sample``). A walking trial whose FSR never reaches the on threshold is an error;
+- FSR faults (:func:`gaittools.ingest._events.repair_fsr_strikes`): a doubled strike (heel
+  re-contact) that splits a cycle in two short ones is removed and the cycles merged; a short cycle
+  that cannot be merged is rejected; a cycle spanning a missed strike (longer than
+  ``missed_strike_min_fraction`` of the trial's median) is flagged. Rejected and flagged cycles are
+  labelled but not retained (``steady`` False) and counted in the report;
 - steady-state trim as the paper ("the first one to two and the last one to two cycles"):
   always ``trim_first`` / ``trim_last`` cycles, plus up to ``trim_extra`` more at each end while
   the next cycle's duration deviates more than ``trim_extra_deviation`` from the trial's median.
@@ -29,7 +34,7 @@ import pandas as pd
 
 from gaittools.conventions import CONDITIONS, EXO_RATE_HZ, STATIC_TRIAL, STROKE_SPLIT
 from gaittools.ingest._config import constructor_kwargs
-from gaittools.ingest._events import HS_TIMINGS, heel_strikes_from_fsr, steady_cycles
+from gaittools.ingest._events import HS_TIMINGS, heel_strikes_from_fsr, repair_fsr_strikes, steady_cycles
 from gaittools.ingest._schema import TrialLabels, concat_trials, summarize, trial_columns
 from gaittools.io.errors import DataFormatError
 from gaittools.io.exo import PARTICIPANTS_FILE, ExoTrial, read_exo_participant, read_exo_participants
@@ -64,6 +69,9 @@ class ExoIngestion:
     onset_sigma, onset_max_s:
         ``onset`` timing: the level baseline + onset_sigma × noise SD of the unloaded FSR, searched
         back at most onset_max_s (s) from the on crossing.
+    double_strike_max_fraction, double_strike_merge_tolerance, missed_strike_min_fraction:
+        FSR-fault repair (see :func:`gaittools.ingest._events.repair_fsr_strikes`): short cycle
+        below this fraction of the median, merge tolerance, long (missed-strike) cycle above.
     trim_first, trim_last, trim_extra, trim_extra_deviation:
         Steady-state trim (see :func:`gaittools.ingest._events.steady_cycles`).
 
@@ -88,6 +96,9 @@ class ExoIngestion:
         trim_last: int = 1,
         trim_extra: int = 1,
         trim_extra_deviation: float = 0.15,
+        double_strike_max_fraction: float = 0.6,
+        double_strike_merge_tolerance: float = 0.25,
+        missed_strike_min_fraction: float = 1.6,
         plausibility: dict | None = None,
     ) -> None:
         self.rate_hz = rate_hz
@@ -105,6 +116,9 @@ class ExoIngestion:
         self.trim_last = trim_last
         self.trim_extra = trim_extra
         self.trim_extra_deviation = trim_extra_deviation
+        self.double_strike_max_fraction = double_strike_max_fraction
+        self.double_strike_merge_tolerance = double_strike_merge_tolerance
+        self.missed_strike_min_fraction = missed_strike_min_fraction
         self.plausibility = plausibility
 
     def _check_params(self) -> None:
@@ -115,6 +129,12 @@ class ExoIngestion:
             )
         if not self.fsr_off_counts < self.fsr_on_counts:
             raise ValueError("ingest.exo.fsr_off_counts must be below ingest.exo.fsr_on_counts")
+        if not 0 < self.double_strike_max_fraction < 1 <= self.missed_strike_min_fraction:
+            raise ValueError("ingest.exo needs 0 < double_strike_max_fraction < 1 <= missed_strike_min_fraction, got "
+                             f"{self.double_strike_max_fraction} and {self.missed_strike_min_fraction}")
+        if not 0 < self.double_strike_merge_tolerance < 1:
+            raise ValueError("ingest.exo.double_strike_merge_tolerance must be in (0, 1), got "
+                             f"{self.double_strike_merge_tolerance}")
         if self.hs_timing not in HS_TIMINGS:
             raise ValueError(f"ingest.exo.hs_timing must be one of {HS_TIMINGS}, got {self.hs_timing!r}")
         for key in ("trim_first", "trim_last", "trim_extra", "trials_per_condition"):
@@ -134,6 +154,8 @@ class ExoIngestion:
         for name in extra:
             log.warning("%s: folder %s is not in %s; ignored", raw_dir, name, PARTICIPANTS_FILE)
         parts = []
+        self._fsr_counts = {"double_strikes_removed": 0, "short_cycles_rejected": 0, "missed_strike_cycles": 0,
+                            "trimmed_steady_state": 0}
         missing: list[str] = []
         no_pitch: list[str] = []
         static_trials = 0
@@ -164,6 +186,12 @@ class ExoIngestion:
             "walking_trials": int(frame.loc[walking, ["participant", "trial"]].drop_duplicates().shape[0]),
             "static_trials": static_trials,
             "trimmed_cycles": counts["cycles"] - counts["retained_cycles"],
+            "dropped_cycles": {
+                "steady_state_trim": self._fsr_counts["trimmed_steady_state"],
+                "missed_strike": self._fsr_counts["missed_strike_cycles"],
+                "short_unmerged": self._fsr_counts["short_cycles_rejected"],
+            },
+            "double_strikes_removed": self._fsr_counts["double_strikes_removed"],
             "retained_cycles_by_participant": {
                 str(p): int(n) for p, n in frame.loc[frame["retained"]]
                 .drop_duplicates(["participant", "trial", "cycle"]).groupby("participant").size().items()
@@ -200,10 +228,20 @@ class ExoIngestion:
         )
         if hs_times.size < 2:
             log.warning("%s: %d heel strike(s) from the FSR: no complete cycle", trial.path, hs_times.size)
+        hs_times, ok, faults = repair_fsr_strikes(
+            hs_times_s=hs_times, short_fraction=self.double_strike_max_fraction,
+            merge_tolerance=self.double_strike_merge_tolerance, long_fraction=self.missed_strike_min_fraction,
+        )
+        for key, n in faults.items():
+            self._fsr_counts[key] += n
+        if faults["missed_strike_cycles"] or faults["double_strikes_removed"] or faults["short_cycles_rejected"]:
+            log.info("%s: FSR faults %s", trial.path, faults)
         steady = steady_cycles(
             durations_s=np.diff(hs_times), trim_first=int(self.trim_first), trim_last=int(self.trim_last),
             trim_extra=int(self.trim_extra), extra_deviation=self.trim_extra_deviation,
         )
+        self._fsr_counts["trimmed_steady_state"] += int((~steady & ok).sum())
+        steady = steady & ok
         return trial_columns(
             labels=labels, time_s=trial.time_s, channels=_channels(trial), fsr=trial.fsr,
             hs_times_s=hs_times, straight_cycles=None, steady_cycles=steady,

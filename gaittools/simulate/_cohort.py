@@ -16,7 +16,9 @@ from gaittools.simulate._writers import write_csv, write_mounting, write_truth_p
 
 NONAN_TRUTH_COLUMNS = ["participant", "trial", "cycle", "t_hs_s", "t_next_hs_s", "t_toe_off_s", "heading_deg",
                        "heading_change_deg", "turning"]
-EXO_TRUTH_COLUMNS = ["participant", "trial", "condition", "cycle", "t_hs_s", "t_next_hs_s", "t_toe_off_s"]
+EXO_TRUTH_COLUMNS = ["participant", "trial", "condition", "cycle", "t_hs_s", "t_next_hs_s", "t_toe_off_s",
+                     "t_contra_toe_off_s", "t_contra_hs_s", "t_fsr_on_s", "t_next_fsr_on_s", "contact",
+                     "contact_load", "next_contact_load", "fsr_double", "stride_m"]
 PARTICIPANT_COLUMNS = ["participant", "sex", "age_yr", "height_cm", "weight_kg", "years_since_stroke",
                        "affected_side", "stroke_type", "fac", "condition_order"]
 
@@ -163,13 +165,15 @@ def simulate_cohort(cfg: dict, *, raw_nonan: Path, raw_exo: Path, truth: Path, s
 
 def _typed(frame: pd.DataFrame, columns: list[str]) -> pd.DataFrame:
     out = frame[columns].copy()
-    for col in ("participant", "trial", "condition"):
+    for col in ("participant", "trial", "condition", "contact"):
         if col in out:
             out[col] = out[col].astype("string")
     out["cycle"] = out["cycle"].astype("int32")
-    for col in ("t_hs_s", "t_next_hs_s", "t_toe_off_s", "heading_deg", "heading_change_deg"):
+    for col in ("t_hs_s", "t_next_hs_s", "t_toe_off_s", "heading_deg", "heading_change_deg", "t_contra_toe_off_s",
+                "t_contra_hs_s", "t_fsr_on_s", "t_next_fsr_on_s", "contact_load", "next_contact_load", "stride_m"):
         if col in out:
             out[col] = out[col].astype("float64")
-    if "turning" in out:
-        out["turning"] = out["turning"].astype(bool)
+    for col in ("turning", "fsr_double"):
+        if col in out:
+            out[col] = out[col].astype(bool)
     return out.reset_index(drop=True)

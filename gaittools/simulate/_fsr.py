@@ -11,6 +11,12 @@ standing) to heel-off. Within an interval the normalized load is
 
 with the divider's asymptote A ≥ 1 above full scale, so a strong heel rails at 4095 (the ADC
 saturates) and a weak (paretic) heel loads to well above baseline but far from full scale. Between intervals the reading is the baseline plus noise.
+
+Faults of a paretic heel (drawn per strike by the stroke simulator, :mod:`._stroke`): the heel
+sensor loads 5–20 ms after the true initial contact on a heel-first strike, 20–50 ms after on a
+flat-foot contact (slower rise, weaker load) and 40–80 ms after on a forefoot contact (much weaker:
+on a weak heel sometimes under the detector's threshold, a missed strike); a heel re-contact after
+heel-off (heel drop in terminal stance) is an extra loaded interval, a doubled strike.
 """
 
 from __future__ import annotations
@@ -34,17 +40,25 @@ class FsrModel:
     asymptote: float = 1.15
 
 
-def loading_mask(*, t: np.ndarray, on_s: np.ndarray, off_s: np.ndarray, rises: np.ndarray, rise_s: float,
+def loading_mask(*, t: np.ndarray, on_s: np.ndarray, off_s: np.ndarray, rises: np.ndarray, rise_s,
                  fall_s: float) -> np.ndarray:
-    """Contact mask in [0, 1] for loaded intervals [on_k, off_k) (``rises[k]``: the interval starts at a strike)."""
+    """Contact mask in [0, 1] for loaded intervals [on_k, off_k) (``rises[k]``: the interval starts at a
+    strike; ``rise_s``: one rise time or one per interval)."""
     on_s, off_s = np.asarray(on_s, float), np.asarray(off_s, float)
     k = np.searchsorted(on_s, t, side="right") - 1
     valid = k >= 0
     kk = np.clip(k, 0, None)
     since = t - on_s[kk]
-    rise = np.where(rises[kk], 1.0 - np.exp(-np.clip(since, 0, None) / rise_s), 1.0)
+    tau_r = np.broadcast_to(np.asarray(rise_s, float), on_s.shape)[kk]
+    rise = np.where(rises[kk], 1.0 - np.exp(-np.clip(since, 0, None) / tau_r), 1.0)
     fall = 0.5 * (1.0 + np.tanh(np.clip((off_s[kk] - t) / fall_s, -50, 50)))
     return np.where(valid, rise * fall, 0.0)
+
+
+def interval_values(*, t: np.ndarray, on_s: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Per-sample value of the interval [on_k, on_k+1) each sample falls in (``values[0]`` before the first)."""
+    k = np.clip(np.searchsorted(np.asarray(on_s, float), t, side="right") - 1, 0, None)
+    return np.asarray(values, float)[k]
 
 
 def stance_level(*, tau: np.ndarray, peak: float) -> np.ndarray:

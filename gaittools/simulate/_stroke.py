@@ -23,6 +23,7 @@ from gaittools.simulate._pattern import LegPattern, walking_envelope
 from gaittools.simulate._profile import THIGH_PITCH_COEFS, perturb_coefs, sinusoid_coefs
 from gaittools.simulate._random import rng_for, uniform_in
 from gaittools.simulate._timing import Phase, ar1, cycle_durations, smooth_process
+from gaittools.simulate._variability import NOMINAL_STANCE, amplitude_scale, kinematic_phase, lerp
 from gaittools.simulate._track import straight_path
 from gaittools.simulate._trial import HipMotion, ThighTruth, thigh_truth, trajectory
 
@@ -51,6 +52,9 @@ EXO_CONVENTION_LEFT: np.ndarray = np.array([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [
 
 @dataclass
 class ConditionEffect:
+    """How a condition changes the participant's gait (NA: none). Log factors and shifts at full
+    adaptation; ``adapt`` is the part still missing in the condition's first trial."""
+
     duration: float
     range: float
     warp: float
@@ -58,6 +62,43 @@ class ConditionEffect:
     stance: float
     circumduction: float
     offset_deg: float
+    ext_shift: float = 0.0
+    flex_shift: float = 0.0
+    ext_amp: float = 0.0
+    flex_amp: float = 0.0
+    adapt: float = 0.0
+
+
+@dataclass
+class Variability:
+    """Per-cycle variability of one participant (SDs; AR(1) with lag-1 correlation ``rho``)."""
+
+    cycle_cv: float
+    stance_sd: float
+    ext_timing_sd: float
+    flex_timing_sd: float
+    ext_amp_cv: float
+    flex_amp_cv: float
+    stride_cv: float
+    ds_sd: float
+    rho: float
+
+
+@dataclass
+class FsrFaults:
+    """Per-strike contact types of the paretic heel and heel re-contacts (see :mod:`._fsr`)."""
+
+    flat_prob: float
+    forefoot_prob: float
+    heel_delay_s: tuple[float, float]
+    flat_delay_s: tuple[float, float]
+    forefoot_delay_s: tuple[float, float]
+    flat_level: tuple[float, float]
+    forefoot_level: tuple[float, float]
+    slow_rise: float
+    double_prob: float
+    double_level: tuple[float, float]
+    double_s: tuple[float, float]
 
 
 @dataclass
@@ -80,6 +121,12 @@ class StrokeParticipant:
     fsr: _fsr.FsrModel
     fsr_peak: float
     standing_load: float
+    severity: float = 0.5
+    swing_ratio: float = 1.0
+    double_support: float = 0.2
+    ds_share: float = 0.5
+    variability: Variability | None = None
+    faults: FsrFaults | None = None
 
 
 def draw_participant(*, seed: int, pid: str, cfg: Section, cycle_shift_s: float = 0.0) -> StrokeParticipant:
@@ -110,17 +157,28 @@ def draw_participant(*, seed: int, pid: str, cfg: Section, cycle_shift_s: float 
         circumduction_deg=float(uniform_in(rng, sc.range("circumduction_deg", lo=0, hi=30))),
     )
     cc = sc.sub("condition")
+    response = float(uniform_in(rng_for(seed, "stroke", pid, "response"), cc.range("response", lo=0, hi=5)))
     conditions = {}
     for cond in CONDITIONS:
         r = rng_for(seed, "stroke", pid, "condition", cond)
+        if cond == "NA":   # no assistance: the participant's own gait
+            conditions[cond] = ConditionEffect(duration=1.0, range=1.0, warp=0.0, shape=np.zeros_like(coefs),
+                                               stance=0.0, circumduction=1.0, offset_deg=0.0)
+            continue
+        g = response
         conditions[cond] = ConditionEffect(
-            duration=float(np.exp(r.normal(0, cc.num("duration_sd", lo=0)))),
-            range=float(np.exp(r.normal(0, cc.num("range_sd", lo=0)))),
-            warp=float(r.normal(0, cc.num("warp_sd", lo=0))),
-            shape=perturb_coefs(rng=r, coefs=np.zeros_like(coefs), sd_deg=cc.num("shape_sd_deg", lo=0)),
-            stance=float(r.normal(0, cc.num("stance_sd", lo=0))),
-            circumduction=float(np.exp(r.normal(0, cc.num("circumduction_sd", lo=0)))),
-            offset_deg=float(r.normal(0, cc.num("offset_sd_deg", lo=0))),
+            duration=float(np.exp(g * r.normal(0, cc.num("duration_sd", lo=0)))),
+            range=float(np.exp(g * r.normal(0, cc.num("range_sd", lo=0)))),
+            warp=float(g * r.normal(0, cc.num("warp_sd", lo=0))),
+            shape=perturb_coefs(rng=r, coefs=np.zeros_like(coefs), sd_deg=g * cc.num("shape_sd_deg", lo=0)),
+            stance=float(g * r.normal(0, cc.num("stance_sd", lo=0))),
+            circumduction=float(np.exp(g * r.normal(0, cc.num("circumduction_sd", lo=0)))),
+            offset_deg=float(g * r.normal(0, cc.num("offset_sd_deg", lo=0))),
+            ext_shift=float(g * r.normal(0, cc.num("ext_shift_sd", lo=0))),
+            flex_shift=float(g * r.normal(0, cc.num("flex_shift_sd", lo=0))),
+            ext_amp=float(g * r.normal(0, cc.num("ext_amp_sd", lo=0))),
+            flex_amp=float(g * r.normal(0, cc.num("flex_amp_sd", lo=0))),
+            adapt=float(uniform_in(r, cc.range("adapt", lo=0, hi=1))),
         )
     body = draw_body(rng=rng, body=cfg.sub("body"), height_cm=float(meta["height_cm"]))
     hip = HipMotion(hip_height_m=body.hip_height_m, hip_half_width_m=body.hip_half_width_m,
@@ -137,9 +195,42 @@ def draw_participant(*, seed: int, pid: str, cfg: Section, cycle_shift_s: float 
     fsr = _fsr.FsrModel(baseline=float(uniform_in(rng, fc.range("baseline", lo=0, hi=2000))), gain=float(gain),
                         noise_sd=fc.num("noise_sd", lo=0, hi=500), rise_s=fc.num("rise_s", lo=1e-4, hi=0.2),
                         fall_s=fc.num("fall_s", lo=1e-3, hi=0.3), asymptote=fc.num("asymptote", lo=1.0, hi=3.0))
+    sev_map = {str(k): v for k, v in sc.mapping("severity").items()}
+    if pid not in sev_map:
+        raise ValueError(f"params: simulate.stroke.severity has no entry for participant {pid!r}")
+    sev = float(sev_map[pid])
+    if not 0.0 <= sev <= 1.0:
+        raise ValueError(f"params: simulate.stroke.severity.{pid} must be in [0, 1], got {sev}")
+    va, asy = sc.sub("variability"), sc.sub("asymmetry")
+    ra = rng_for(seed, "stroke", pid, "asymmetry")
+    ratio = 1.0 + sev * float(uniform_in(ra, asy.range("swing_ratio_gain", lo=0, hi=3))) \
+        + float(ra.normal(0.0, asy.num("swing_ratio_sd", lo=0, hi=0.5)))
+    ds = float(uniform_in(ra, asy.range("double_support", lo=0.0, hi=0.5))) + sev * asy.num("double_support_gain",
+                                                                                         lo=0, hi=0.3)
+    stance = (ratio * ds + 1.0) / (ratio + 1.0)   # paretic swing / non-paretic swing = ratio
+    variability = Variability(
+        cycle_cv=lerp(va.pair("cycle_cv", lo=0, hi=0.5), sev),
+        stance_sd=lerp(va.pair("stance_sd", lo=0, hi=0.2), sev),
+        ext_timing_sd=lerp(va.pair("ext_timing_sd", lo=0, hi=0.2), sev),
+        flex_timing_sd=lerp(va.pair("flex_timing_sd", lo=0, hi=0.2), sev),
+        ext_amp_cv=lerp(va.pair("ext_amp_cv", lo=0, hi=0.5), sev),
+        flex_amp_cv=lerp(va.pair("flex_amp_cv", lo=0, hi=0.5), sev),
+        stride_cv=lerp(va.pair("stride_cv", lo=0, hi=0.5), sev),
+        ds_sd=va.num("ds_sd", lo=0, hi=0.1), rho=va.num("rho", lo=0, hi=0.99))
+    ff = fc.sub("faults")
+    faults = FsrFaults(
+        flat_prob=lerp(ff.pair("flat_prob", lo=0, hi=1), sev),
+        forefoot_prob=lerp(ff.pair("forefoot_prob", lo=0, hi=1), sev) + (ff.num("weak_forefoot_extra", lo=0, hi=1)
+                                                                        if weak else 0.0),
+        heel_delay_s=ff.range("heel_delay_s", lo=0, hi=0.2), flat_delay_s=ff.range("flat_delay_s", lo=0, hi=0.2),
+        forefoot_delay_s=ff.range("forefoot_delay_s", lo=0, hi=0.2),
+        flat_level=ff.range("flat_level", lo=0, hi=1.5), forefoot_level=ff.range("forefoot_level", lo=0, hi=1.5),
+        slow_rise=ff.num("slow_rise_factor", lo=1, hi=20),
+        double_prob=lerp(ff.pair("double_prob", lo=0, hi=0.5), sev),
+        double_level=ff.range("double_level", lo=0, hi=1.5), double_s=ff.range("double_s", lo=0.01, hi=0.3))
     return StrokeParticipant(
         pid=pid, meta=meta, side=side, cycle_s=cycle,
-        stance=float(uniform_in(rng, sc.range("stance_fraction", lo=0.4, hi=0.8))),
+        stance=float(stance),
         heel_off=float(uniform_in(rng, sc.range("heel_off_fraction", lo=0.1, hi=0.6))),
         stride_m=float(uniform_in(rng, sc.range("stride_length_m", lo=0.2, hi=2.0))),
         scale=float(np.exp(rng.normal(0.0, sc.num("pitch_scale_sd", lo=0)))),
@@ -149,6 +240,9 @@ def draw_participant(*, seed: int, pid: str, cfg: Section, cycle_shift_s: float 
         mounting=mounting, bias=bias, fsr=fsr,
         fsr_peak=float(uniform_in(rng, fc.range("loading_peak", lo=0, hi=1))),
         standing_load=float(uniform_in(rng, fc.range("standing_load", lo=0.1, hi=1.5))),
+        severity=sev, swing_ratio=float(ratio), double_support=ds,
+        ds_share=float(uniform_in(ra, asy.range("ds_share", lo=0.1, hi=0.9))),
+        variability=variability, faults=faults,
     )
 
 
@@ -187,20 +281,52 @@ def _exo_columns(*, ro: _sensor.Readout, fsr: np.ndarray, t_out: np.ndarray, cro
     return cols
 
 
+def _strike_faults(*, rng: np.random.Generator, f: FsrFaults, n: int) -> dict[str, np.ndarray]:
+    """Per strike: contact type (0 heel-first, 1 flat-foot, 2 forefoot), FSR delay (s), load factor, rise factor."""
+    u = rng.uniform(size=n)
+    kind = np.where(u < f.forefoot_prob, 2, np.where(u < f.forefoot_prob + f.flat_prob, 1, 0))
+    lo = np.choose(kind, [f.heel_delay_s[0], f.flat_delay_s[0], f.forefoot_delay_s[0]])
+    hi = np.choose(kind, [f.heel_delay_s[1], f.flat_delay_s[1], f.forefoot_delay_s[1]])
+    delay = lo + (hi - lo) * rng.uniform(size=n)
+    lv = rng.uniform(size=n)
+    level = np.choose(kind, [np.ones(n), f.flat_level[0] + (f.flat_level[1] - f.flat_level[0]) * lv,
+                             f.forefoot_level[0] + (f.forefoot_level[1] - f.forefoot_level[0]) * lv])
+    rise = np.where(kind > 0, f.slow_rise, 1.0)
+    return {"kind": kind, "delay": delay, "level": level, "rise": rise}
+
+
+CONTACT_NAMES: tuple[str, ...] = ("heel", "flat", "forefoot")
+
+
 def simulate_walk(*, seed: int, part: StrokeParticipant, condition: str, k: int, session_index: int,
                   n_session: int, cfg: Section, keep_truth: bool = False) -> ExoTrial:
     """One walking trial (``condition``, repetition ``k``) at 100 Hz; ``session_index`` is its place
-    (0-based) among the session's ``n_session`` recorded walking trials (for the fatigue drift)."""
+    (0-based) among the session's ``n_session`` recorded walking trials (for the fatigue drift).
+
+    Between trials: a self-selected speed draw (cycle duration, stride, range and stance change with
+    it), fatigue (linear over the session) and adaptation to the device (an assisted condition's
+    effect grows over its trials). Within a trial: per-cycle AR(1) draws of cycle duration, stance
+    fraction, double support, timing and amplitude of peak extension and peak flexion and stride
+    length (:mod:`._variability`), and per-strike FSR contact faults (:mod:`._fsr`).
+    """
     sc = cfg.sub("stroke")
     trc = sc.sub("transient")
+    tc = sc.sub("trial")
     rng = rng_for(seed, "stroke", part.pid, "trial", condition, k)
+    rv = rng_for(seed, "stroke", part.pid, "trial", condition, k, "variability")
+    rf = rng_for(seed, "stroke", part.pid, "trial", condition, k, "fsr")
+    va = part.variability
     dt = 1.0 / EXO_RATE_HZ
     ce = part.conditions[condition]
+    m = 1.0 - ce.adapt * float(np.exp(-(k - 1) / tc.num("adapt_trials", lo=0.1, hi=20)))
+    z = float(rv.normal(0.0, tc.num("speed_sd", lo=0, hi=0.5)))   # log speed factor of this trial
     fat = sc.sub("fatigue_per_trial")
     drift = session_index - 0.5 * (n_session - 1)
-    t_mean = part.cycle_s * ce.duration * (1.0 + fat.num("duration", lo=-0.1, hi=0.1) * drift)
-    range_f = part.scale * ce.range * (1.0 + fat.num("range", lo=-0.1, hi=0.1) * drift)
-    stance = part.stance + ce.stance
+    t_mean = part.cycle_s * ce.duration ** m * np.exp(-tc.num("speed_cadence_share", lo=0, hi=1) * z) \
+        * (1.0 + fat.num("duration", lo=-0.1, hi=0.1) * drift)
+    range_f = part.scale * ce.range ** m * np.exp(tc.num("speed_range_exponent", lo=0, hi=2) * z) \
+        * (1.0 + fat.num("range", lo=-0.1, hi=0.1) * drift)
+    stance = part.stance + m * ce.stance - tc.num("speed_stance_slope", lo=0, hi=0.5) * z
 
     # --- how many heel strikes fit on the walkway
     phi_a = float(uniform_in(rng, trc.range("start_phase", lo=0.0, hi=0.95)))
@@ -210,14 +336,13 @@ def simulate_walk(*, seed: int, part: StrokeParticipant, condition: str, k: int,
     ss0, ss1 = trc.pair("stride_factors_start", lo=0.1, hi=1.5)
     se0, se1 = trc.pair("stride_factors_stop", lo=0.1, hi=1.5)
     walkway = sc.num("walkway_m", lo=1.0, hi=100.0)
-    stride_nom = part.stride_m * np.sqrt(ce.duration)
+    stride_nom = part.stride_m * np.sqrt(ce.duration ** m) * np.exp((1.0 - tc.num("speed_cadence_share")) * z)
     rest = (1.0 - phi_a) * ss0 + ss1 + se0 + stop * se1
     n_hs = max(4, 3 + int(round(walkway / stride_nom - rest)))   # heel strikes 1..n_hs
 
     # --- timing knots: standing, partial first cycle, cycles 1..n_hs-1, partial last, standing
     stand0, stand1 = uniform_in(rng, sc.range("standing_s", lo=0.2, hi=10.0), size=2)
-    durs = cycle_durations(rng=rng, n=n_hs + 1, mean_s=t_mean, cv=sc.num("cycle_cv", lo=0, hi=0.5),
-                           rho=sc.num("cycle_rho", lo=0, hi=0.99))
+    durs = cycle_durations(rng=rv, n=n_hs + 1, mean_s=t_mean, cv=va.cycle_cv, rho=va.rho)
     factors = np.ones(n_hs + 1)
     factors[0], factors[1], factors[n_hs - 1], factors[n_hs] = fs0, fs1, fe0, fe1
     seg = durs * factors
@@ -235,12 +360,22 @@ def simulate_walk(*, seed: int, part: StrokeParticipant, condition: str, k: int,
     n_pad = int(round(PAD_S / dt))
     t = (np.arange(n_out + 2 * n_pad) - n_pad) * dt
 
+    # --- per-cycle draws (cycle j spans Φ in [j, j+1); j = 0..n_hs), AR(1): a slow drift
+    n_c = n_hs + 1
+    stance_j = np.clip(stance + ar1(rng=rv, n=n_c, sd=va.stance_sd, rho=va.rho), 0.45, 0.8)
+    ds1 = np.clip(part.double_support * part.ds_share + ar1(rng=rv, n=n_c, sd=va.ds_sd, rho=va.rho), 0.03, 0.3)
+    ds2 = np.clip(part.double_support * (1 - part.ds_share) + ar1(rng=rv, n=n_c, sd=va.ds_sd, rho=va.rho), 0.03, 0.3)
+    ext_shift = m * ce.ext_shift + (stance_j - NOMINAL_STANCE) + ar1(rng=rv, n=n_c, sd=va.ext_timing_sd, rho=va.rho)
+    flex_shift = m * ce.flex_shift + 0.5 * (stance_j - NOMINAL_STANCE) + ar1(rng=rv, n=n_c, sd=va.flex_timing_sd,
+                                                                              rho=va.rho)
+    xe = np.exp(m * ce.ext_amp + ar1(rng=rv, n=n_c, sd=va.ext_amp_cv, rho=va.rho)) - 1.0
+    xf = np.exp(m * ce.flex_amp + ar1(rng=rv, n=n_c, sd=va.flex_amp_cv, rho=va.rho)) - 1.0
+
     ramp = trc.num("ramp_cycles", lo=0.1, hi=5.0)
     env = walking_envelope(phi_start=phi_a, ramp_in=ramp, phi_stop=n_hs + stop, ramp_out=ramp)
     stride_vals = np.full(n_hs + 1, 1.0)
     stride_vals[0], stride_vals[1], stride_vals[n_hs - 1], stride_vals[n_hs] = ss0, ss1, se0, se1
-    stride_vals *= np.exp(ar1(rng=rng, n=n_hs + 1, sd=sc.num("stride_cv", lo=0, hi=0.5),
-                               rho=sc.num("cycle_process_rho", lo=0, hi=0.99)))
+    stride_vals *= np.exp(ar1(rng=rv, n=n_hs + 1, sd=va.stride_cv, rho=va.rho))
     knots_c = np.arange(n_hs + 1) + 0.5
     path = straight_path(distance_m=3.0 * walkway + 5.0, heading_rad=float(rng.uniform(-np.pi, np.pi)))
     probe = trajectory(t=t, phase=phase, path=path, hip=part.hip,
@@ -251,34 +386,64 @@ def simulate_walk(*, seed: int, part: StrokeParticipant, condition: str, k: int,
 
     pat = part.pattern
     pattern = LegPattern(
-        pitch_coefs=pat.pitch_coefs + ce.shape, abd_coefs=pat.abd_coefs, rot_coefs=pat.rot_coefs,
+        pitch_coefs=pat.pitch_coefs + m * ce.shape, abd_coefs=pat.abd_coefs, rot_coefs=pat.rot_coefs,
         stand_pitch_deg=pat.stand_pitch_deg, ext_reduction=pat.ext_reduction, flex_reduction=pat.flex_reduction,
-        bump_kappa=pat.bump_kappa, warp_beta=float(np.clip(pat.warp_beta + ce.warp, -0.8, 0.8)),
-        warp_center=pat.warp_center, circumduction_deg=pat.circumduction_deg * ce.circumduction,
+        bump_kappa=pat.bump_kappa, warp_beta=float(np.clip(pat.warp_beta + m * ce.warp, -0.8, 0.8)),
+        warp_center=pat.warp_center, circumduction_deg=pat.circumduction_deg * ce.circumduction ** m,
     )
     s_vals = range_f * np.exp(ar1(rng=rng, n=n_hs + 1, sd=sc.num("cycle_scale_sd", lo=0),
                                   rho=sc.num("cycle_process_rho", lo=0, hi=0.99)))
-    o_vals = part.offset_deg + ce.offset_deg + ar1(rng=rng, n=n_hs + 1, sd=sc.num("cycle_offset_sd_deg", lo=0),
-                                                   rho=sc.num("cycle_process_rho", lo=0, hi=0.99))
-    truth = thigh_truth(tr, pattern=pattern, phi_leg=tr.phi, scale=smooth_process(knots_phi=knots_c, values=s_vals),
+    o_vals = part.offset_deg + m * ce.offset_deg + ar1(rng=rng, n=n_hs + 1, sd=sc.num("cycle_offset_sd_deg", lo=0),
+                                                       rho=sc.num("cycle_process_rho", lo=0, hi=0.99))
+    kin_phase = kinematic_phase(n_hs=n_hs, ext_shift=ext_shift, flex_shift=flex_shift)
+    u, du = kin_phase(tr.phi)
+    scale = amplitude_scale(scale=smooth_process(knots_phi=knots_c, values=s_vals),
+                            ext_process=smooth_process(knots_phi=knots_c, values=xe),
+                            flex_process=smooth_process(knots_phi=knots_c, values=xf))
+    truth = thigh_truth(tr, pattern=pattern, phi_leg=u, scale=scale,
                         offset=smooth_process(knots_phi=knots_c, values=o_vals), envelope=env, hip=part.hip,
-                        left=part.side == "left", sensor_c=part.sensor_c)
+                        left=part.side == "left", sensor_c=part.sensor_c, phi_dot_leg=du * tr.phi_dot)
 
-    # --- events: heel strikes 1..n_hs, heel-offs and toe-offs
+    # --- events: heel strikes 1..n_hs, heel-offs, toe-offs, contralateral toe-off and heel strike
     hs_levels = np.arange(1, n_hs + 1, dtype=float)
     hs = knot_t[2:2 + n_hs].copy()
-    ho_levels = np.concatenate([[max(part.heel_off, phi_a + 0.03)], hs_levels[:-1] + part.heel_off])
+    cyc = np.arange(1, n_hs)                               # complete cycles j = 1..n_hs-1
+    ho_frac = np.clip(part.heel_off + (stance_j - stance), 0.1, stance_j - 0.04)
+    ho_levels = np.concatenate([[max(part.heel_off, phi_a + 0.03)], hs_levels[:-1] + ho_frac[1:n_hs]])
     ho = phase.crossing_times(ho_levels)
-    to = phase.crossing_times(hs_levels[:-1] + stance)
+    to = phase.crossing_times(cyc + stance_j[cyc])
+    contra_to = phase.crossing_times(cyc + ds1[cyc])
+    contra_hs = phase.crossing_times(cyc + stance_j[cyc] - ds2[cyc])
 
-    # --- FSR: loaded while standing (until the first heel-off), from each strike to its heel-off,
-    #     and from the last strike to the end
-    on = np.concatenate([[t[0] - 1.0], hs])
-    off = np.concatenate([ho, [t[-1] + 10.0]])
-    rises = np.concatenate([[False], np.ones(n_hs, bool)])
-    mask = _fsr.loading_mask(t=t, on_s=on, off_s=off, rises=rises, rise_s=part.fsr.rise_s, fall_s=part.fsr.fall_s)
+    # --- FSR: loaded while standing (until the first heel-off), from each strike's (late) heel
+    #     loading to its heel-off, during heel re-contacts, and from the last strike to the end
+    f = part.faults
+    sf = _strike_faults(rng=rf, f=f, n=n_hs)
+    fsr_on = hs + sf["delay"]
+    intervals = [(t[0] - 1.0, ho[0], False, 1.0, 1.0)]
+    double = np.zeros(n_hs - 1, dtype=bool)
+    for i in range(n_hs):
+        off_i = ho[i + 1] if i + 1 < n_hs else t[-1] + 10.0
+        intervals.append((fsr_on[i], off_i, True, float(sf["level"][i]), float(sf["rise"][i])))
+        if i + 1 < n_hs and rf.uniform() < f.double_prob:   # heel re-contact after heel-off in cycle i
+            a_t = max(ho[i + 1] + 0.04, hs[i] + 0.45)
+            b_t = min(to[i] + 0.1, hs[i + 1] - 0.45)
+            dur = float(uniform_in(rf, f.double_s))
+            if b_t - dur > a_t:
+                t_d = float(rf.uniform(a_t, b_t - dur))
+                intervals.append((t_d, t_d + dur, True, float(uniform_in(rf, f.double_level)) / 0.9, 1.0))
+                double[i] = True
+    iv = np.array([row[:2] for row in intervals])
+    order = np.argsort(iv[:, 0])
+    on_s, off_s = iv[order, 0], iv[order, 1]
+    rises = np.array([intervals[j][2] for j in order])
+    lvl = np.array([intervals[j][3] for j in order])
+    rise_s = part.fsr.rise_s * np.array([intervals[j][4] for j in order])
+    mask = _fsr.loading_mask(t=t, on_s=on_s, off_s=off_s, rises=rises, rise_s=rise_s, fall_s=part.fsr.fall_s)
+    factor = _fsr.interval_values(t=t, on_s=on_s, values=lvl)
     tau = tr.phi - np.floor(tr.phi)
-    level = tr.envelope * _fsr.stance_level(tau=tau, peak=part.fsr_peak) + (1.0 - tr.envelope) * part.standing_load
+    level = tr.envelope * factor * _fsr.stance_level(tau=tau, peak=part.fsr_peak) \
+        + (1.0 - tr.envelope) * part.standing_load
     fsr = _fsr.counts(rng=rng, load=mask * level, model=part.fsr)
 
     imu = cfg.sub("exo_imu")
@@ -293,6 +458,15 @@ def simulate_walk(*, seed: int, part: StrokeParticipant, condition: str, k: int,
         "t_hs_s": hs[:-1],
         "t_next_hs_s": hs[1:],
         "t_toe_off_s": to,
+        "t_contra_toe_off_s": contra_to,
+        "t_contra_hs_s": contra_hs,
+        "t_fsr_on_s": fsr_on[:-1],
+        "t_next_fsr_on_s": fsr_on[1:],
+        "contact": np.array([CONTACT_NAMES[c] for c in sf["kind"][:-1]], dtype=object),
+        "contact_load": sf["level"][:-1],
+        "next_contact_load": sf["level"][1:],
+        "fsr_double": double,
+        "stride_m": stride(cyc.astype(float) + 0.5)[0],
     }
     out = ExoTrial(columns=cols, cycles=cycles)
     if keep_truth:

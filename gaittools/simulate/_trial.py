@@ -97,10 +97,16 @@ class ThighTruth:
 
 
 def thigh_truth(tr: Trajectory, *, pattern: LegPattern, phi_leg: np.ndarray, scale: Process, offset: Process,
-                envelope: Process | None, hip: HipMotion, left: bool, sensor_c: np.ndarray) -> ThighTruth:
-    """Rigid-body thigh: orientation, angular velocity and specific force at the sensor (m/s², rad/s)."""
+                envelope: Process | None, hip: HipMotion, left: bool, sensor_c: np.ndarray,
+                phi_dot_leg: np.ndarray | None = None) -> ThighTruth:
+    """Rigid-body thigh: orientation, angular velocity and specific force at the sensor (m/s², rad/s).
+
+    ``phi_dot_leg`` is the rate of ``phi_leg`` (1/s) when the leg's phase is not ``tr.phi`` plus a
+    constant (the stroke cohort's kinematic phase); None: ``tr.phi_dot``.
+    """
     dt = float(tr.t[1] - tr.t[0])
-    ang = leg_angles(pattern, phi=phi_leg, phi_dot=tr.phi_dot, scale=scale, offset=offset, envelope=envelope)
+    rate = tr.phi_dot if phi_dot_leg is None else phi_dot_leg
+    ang = leg_angles(pattern, phi=phi_leg, phi_dot=rate, scale=scale, offset=offset, envelope=envelope)
     r_wc, w_w = kin.thigh_orientation(pitch=ang["pitch"], abd=ang["abd"], rot=ang["rot"], psi=tr.psi,
                                       pitch_rate=ang["pitch_rate"], abd_rate=ang["abd_rate"],
                                       rot_rate=ang["rot_rate"], psi_rate=tr.psi_rate, left=left)

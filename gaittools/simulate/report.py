@@ -122,7 +122,7 @@ def stroke_figures(raw_exo: Path, truth: Path, *, trim: int = 2) -> dict:
         first_cond = str(row["condition_order"]).split(">")[0]
         first_trial = next((f"{first_cond}_T{k}" for k in range(1, 50) if (folder / f"{first_cond}_T{k}.csv").exists()),
                            None)
-        fsr_on, fsr_off, curves = [], [], []
+        fsr_on, fsr_off, fsr_fault, curves = [], [], [], []
         for f in sorted(folder.glob("*_T*.csv")):
             log = _read(f, ["t_ms", "fsr_heel", "pitch_deg"])
             t = log["t_ms"].to_numpy() / 1000.0
@@ -131,13 +131,15 @@ def stroke_figures(raw_exo: Path, truth: Path, *, trim: int = 2) -> dict:
             st = ct[ct["steady"]]
             grid = st["t_hs_s"].to_numpy()[:, None] + np.arange(0, 101, 2)[None, :] / 100.0 * st["duration"].to_numpy()[:, None]
             curves.append(np.interp(grid.ravel(), t, log["pitch_deg"].to_numpy(float)).reshape(grid.shape))
-            for hs, ho in zip(ct["t_hs_s"], ct["t_hs_s"] + 0.3 * ct["duration"]):
-                seg = fsr[(t >= hs + 0.03) & (t <= ho)]
+            # heel-first strikes load fully from the FSR's onset; flat-foot / forefoot contacts are
+            # the paretic heel's faults (weaker, later; counted apart)
+            for on, ho, kind in zip(ct["t_fsr_on_s"], ct["t_hs_s"] + 0.3 * ct["duration"], ct["contact"]):
+                seg = fsr[(t >= on + 0.03) & (t <= ho)]
                 if seg.size:
-                    fsr_on.append(seg.min())
-            for to, nxt in zip(ct["t_toe_off_s"], ct["t_next_hs_s"]):
-                seg = fsr[(t >= to) & (t < nxt - 0.02)]
-                if seg.size:
+                    (fsr_on if kind == "heel" else fsr_fault).append(seg.max() if kind != "heel" else seg.min())
+            for to, nxt, dbl in zip(ct["t_toe_off_s"], ct["t_next_fsr_on_s"], ct["fsr_double"]):
+                seg = fsr[(t >= to + 0.12) & (t < nxt - 0.02)]
+                if seg.size and not dbl:
                     fsr_off.append(seg.max())
         steady = c[c["steady"]]
         curve = np.concatenate(curves).mean(axis=0)
@@ -155,6 +157,10 @@ def stroke_figures(raw_exo: Path, truth: Path, *, trim: int = 2) -> dict:
             "cycle_mean_s": float(steady["duration"].mean()), "cycle_sd_s": float(steady["duration"].std()),
             "fsr_stance_min": float(np.min(fsr_on)) if fsr_on else np.nan,
             "fsr_swing_max": float(np.max(fsr_off)) if fsr_off else np.nan,
+            "fsr_fault_share": float(len(fsr_fault) / max(len(fsr_fault) + len(fsr_on), 1)),
+            "fsr_fault_under_800": float(np.mean(np.array(fsr_fault) < 800)) if fsr_fault else 0.0,
+            "fsr_delay_ms": float(1000 * (c["t_fsr_on_s"] - c["t_hs_s"]).mean()),
+            "fsr_double_cycles": int(c["fsr_double"].sum()),
             **{f"cycle_{cond}_s": float(steady.loc[steady["condition"] == cond, "duration"].mean())
                for cond in CONDITIONS},
         })

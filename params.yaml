@@ -124,7 +124,7 @@ simulate:
       flex_timing_sd: [0.02, 0.035]  # timing of peak swing flexion (cycles)
       ext_amp_cv: [0.037, 0.115]     # peak-extension amplitude (log-SD; Oeken: hip extension 3.7-11.5 %)
       flex_amp_cv: [0.065, 0.118]    # peak-flexion amplitude (Oeken: knee flexion in swing 6.5-11.8 %)
-      stride_cv: [0.11, 0.16]        # stride length (log-SD of a smooth AR(1): measured CV 7.5-12.5 %, Oeken step length)
+      stride_cv: [0.12, 0.155]       # stride length (log-SD of a smooth AR(1): measured CV 7.5-12.5 %, Oeken step length)
       ds_sd: 0.01               # each double-support fraction (cycles)
       rho: 0.7                  # lag-1 correlation: a slow drift, not white noise
     asymmetry:                  # paretic/non-paretic swing ratio = 1 + severity * gain + N(0, sd) (Patterson 2008)

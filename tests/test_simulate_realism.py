@@ -14,6 +14,13 @@ import pytest
 
 from gaittools.params import load_params
 from gaittools.simulate import simulate_cohort
+from gaittools.simulate.variability_figures import (
+    FIGURES,
+    PUBLISHED,
+    SYMMETRIC_SWING_RATIO,
+    healthy_floor,
+    stroke_variability,
+)
 from gaittools.simulate.report import (
     collect,
     excerpt_comparison,
@@ -107,12 +114,43 @@ def test_fsr_levels_suit_a_fixed_threshold_detector(stroke):
     assert (pp["fsr_swing_max"] <= 500).all()
 
 
-def test_default_stroke_cohort_has_the_papers_trial_structure(tmp_path):
+@pytest.fixture(scope="module")
+def default_stroke(tmp_path_factory):
+    """The default stroke cohort exactly as the pipeline makes it (no healthy participants)."""
     params = load_params(Path(__file__).parents[1] / "params.yaml")
     cfg = copy.deepcopy(params["simulate"])
-    cfg["n_healthy"] = 0  # the stroke cohort exactly as the default pipeline makes it
-    paths = {"raw_nonan": tmp_path / "nonan", "raw_exo": tmp_path / "exo", "truth": tmp_path / "truth"}
+    cfg["n_healthy"] = 0
+    root = tmp_path_factory.mktemp("default-stroke")
+    paths = {"raw_nonan": root / "nonan", "raw_exo": root / "exo", "truth": root / "truth"}
     summary = simulate_cohort(cfg, seed=params["seed"], **paths)
+    return summary, paths
+
+
+def test_default_stroke_variability_is_in_the_published_ranges_and_above_healthy(default_stroke, excerpt_dir):
+    """Öken 2008 (within-session CVs, faster … slow walkers) and Patterson 2008 (swing ratio); every
+    stroke participant more variable than each real healthy excerpt participant."""
+    _, paths = default_stroke
+    var = stroke_variability(paths["raw_exo"], paths["truth"]).set_index("participant")
+    floor = healthy_floor(excerpt_dir)
+    for fig, (lo, hi, src) in PUBLISHED.items():
+        assert var[fig].between(lo, hi).all(), (fig, src, var[fig].round(2).to_dict())
+    for fig in FIGURES:
+        if fig in ("swing_ratio", "stride_length_cv_pct"):
+            continue
+        assert (var[fig] > floor[fig].max()).all(), (fig, var[fig].round(2).to_dict(), floor[fig].max())
+    # the label-locking figure of the review: 0.9 %GC before; real healthy 0.5-0.7
+    assert (var["peak_extension_phase_sd_pct_gc"] > 1.5 * floor["peak_extension_phase_sd_pct_gc"].max()).all()
+    # severity spread: a near-normal and a severe participant; temporal asymmetry as Patterson's cohort
+    ss = var["single_support_cv_pct"]
+    assert ss.min() < 8.0 and ss.max() > 10.0
+    ratio = var["swing_ratio"]
+    asym = ~ratio.between(*SYMMETRIC_SWING_RATIO)
+    assert 2 <= asym.sum() <= 4 and ratio.max() > 1.2 and ratio.min() < 1.1
+    assert ratio.idxmax() in ("S01", "S04")          # the more severe, the more asymmetric
+
+
+def test_default_stroke_cohort_has_the_papers_trial_structure(default_stroke):
+    summary, paths = default_stroke
     assert summary["n_stroke"] == 5 and summary["n_exo_trials"] == 5 * 15 - 1
     s = stroke_figures(paths["raw_exo"], paths["truth"])
     pp = s["per_participant"].set_index("participant")

@@ -5,7 +5,9 @@
 Without ``--from-raw`` the cohort of the params file's ``simulate:`` section is simulated into a
 temporary directory; with it, the simulate stage's output under ``data.synthetic.*`` is
 read. Every figure is computed from the raw files as a reader sees them (plus the truth), and the
-target range of issue 2 is printed beside it.
+target range of issue 2 is printed beside it; the stroke cohort's cycle-to-cycle variability
+(issue 10, :mod:`gaittools.simulate.variability_figures`) beside the published stroke range and
+the real healthy excerpt.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import pandas as pd
 import pyarrow.csv as pacsv
 
 from gaittools.conventions import CONDITIONS
+from gaittools.simulate.variability_figures import format_variability, healthy_floor, stroke_variability
 from gaittools.simulate._profile import (
     THIGH_PITCH_COEFS,
     fourier_eval,
@@ -226,10 +229,12 @@ def collect(*, raw_nonan: Path, raw_exo: Path, truth: Path, excerpt_dir: Path | 
         "stroke_cycle_sd_s": s["cycle_sd_s"],
         "static_acc_rel_error": float(np.abs(s["per_participant"]["static_acc_mean_g"] - 1.0).max()),
     }
+    fig["variability"] = stroke_variability(raw_exo, truth)
     if excerpt_dir is not None and Path(excerpt_dir).is_dir():
         ex = excerpt_comparison(h["pitch_curves"], Path(excerpt_dir))
         fig["excerpt"] = ex
         fig["healthy_pitch_corr"] = ex["corr_grand_mean"]
+        fig["healthy_floor"] = healthy_floor(Path(excerpt_dir))
     return fig
 
 
@@ -271,6 +276,8 @@ def format_report(fig: dict) -> str:
     pp = s["per_participant"]
     with pd.option_context("display.width", 200, "display.max_columns", 30):
         lines.append(pp.round(3).to_string(index=False))
+    if "variability" in fig:
+        lines.append(format_variability(fig["variability"], fig.get("healthy_floor")))
     if "derivative_check" in fig:
         d = fig["derivative_check"]
         lines.append(f"Segment-frame gyr_y vs d(pitch)/dt (truth, one trial): RMS error {d['rms_rel_error']:.2%} "

@@ -1,0 +1,171 @@
+"""How hard is the synthetic stroke cohort? Each stage's RMSE beside the paper's (prints, asserts nothing).
+
+    PYTHONPATH=$PWD python benchmarks/bench_difficulty.py [--params params.yaml] [--archs lstm tcn transformer]
+        [--participants S01 ...] [--stage1-only] [--no-scratch] [--threads 1]
+
+Per architecture, mean over participants of the participant-wise phase RMSE (%GC) on the evaluated
+cycles (every walking trial after the first; gaittools.stage2.evaluation_dataset):
+
+- zero-shot: the pre-trained model on the aligned signals (the study's aligned baseline);
+- Stage 1 / Stage 1+2 of the pre-trained model: ``stage1:`` (LwF, lr 1e-4, λ 0.1, 30 epochs on the
+  first walking trial) then the ``stage2:`` prequential LoRA replay (conditional policy);
+- Stage 1 / Stage 1+2 from random initialization (the control of the review): the same
+  architecture built from ``models.<arch>`` with the pre-trained model's input normalization,
+  calibrated by fine-tuning (``method: ft``, lr 1e-4, the same epochs; LwF has no teacher here).
+
+Paper (Table 3 and text, LOSO-selected hyper-parameters): aligned zero-shot LSTM 22.20, TCN 14.56,
+Transformer 7.37 %GC; Stage 1 3.91 / 3.62 / 3.49; Stage 1+2 2.9–3.5 (Transformer 2.90). The
+from-scratch control is a finding, not a target.
+
+Data: ``data.interim_exo``, ``align.output`` and ``<pretrain.models_dir>/<arch>.pt`` (all
+required: run the simulate, ingest_exo, align and pretrain stages first). Cost: one Stage 1 (30
+epochs over ~1000 windows) and one replay per participant, architecture and initialization;
+``--stage1-only`` skips the replays.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from tqdm import tqdm
+
+from gaittools.metrics import evaluate_predictions
+from gaittools.models import build_model
+from gaittools.models.checkpoint import load_checkpoint
+from gaittools.params import load_params
+from gaittools.personalize import prepare_participant
+from gaittools.stage1 import calibration_dataset, stage1_from_params
+from gaittools.stage2 import evaluation_dataset, predict_dataset, replay_samples, stage2_from_params
+
+PAPER: dict[str, dict[str, str]] = {
+    "lstm": {"zero_shot": "22.20", "stage1": "3.91", "stage2": "2.9-3.5"},
+    "tcn": {"zero_shot": "14.56", "stage1": "3.62", "stage2": "2.9-3.5"},
+    "transformer": {"zero_shot": "7.37", "stage1": "3.49", "stage2": "2.90"},
+}
+
+
+def _rmse(ev, preds: dict[str, np.ndarray], metrics: dict) -> dict[str, float]:
+    samples = replay_samples(ev, preds, replay_index=np.zeros(len(ev), dtype=np.int64))
+    out = {}
+    for stage in preds:
+        _, part, _ = evaluate_predictions(samples[samples["stage"] == stage], **metrics)
+        out[stage] = float(part.iloc[0]["rmse_pct"])
+    return out
+
+
+def _scratch(arch: str, params: dict, pretrained: torch.nn.Module, seed: int) -> torch.nn.Module:
+    torch.manual_seed(seed)
+    model = build_model(arch, **params["models"][arch])
+    model.set_normalization(pretrained.norm.mean.clone(), pretrained.norm.std.clone())
+    return model.eval()
+
+
+def run_one(*, arch: str, frame: pd.DataFrame, rotation, pretrained: torch.nn.Module, params: dict,
+            init: str, stage1_only: bool) -> dict[str, float]:
+    """RMSE (%GC) per stage for one participant and one initialization (``pretrained`` / ``scratch``)."""
+    seed = int(params["seed"])
+    metrics = dict(params.get("metrics", {}))
+    prepared, _ = prepare_participant(frame, rotation=rotation, **params.get("personalize", {}).get("pitch", {}))
+    calib = calibration_dataset(prepared)
+    ev = evaluation_dataset(prepared)
+    s1_cfg = dict(params["stage1"])
+    s1_cfg.pop("grid", None)
+    if init == "pretrained":
+        start = pretrained
+        s1 = stage1_from_params(s1_cfg, seed=seed).fit(start, calib)
+    else:
+        start = _scratch(arch, params, pretrained, seed)
+        s1 = stage1_from_params(s1_cfg, seed=seed, method="ft").fit(start, calib)
+    ep = max(s1.epochs_)
+    m1 = s1.model_at(ep)
+    preds = {"stage1": predict_dataset(m1, ev)}
+    if init == "pretrained":
+        preds["baseline"] = predict_dataset(pretrained, ev)
+    if not stage1_only:
+        s2_cfg = dict(params["stage2"])
+        s2_cfg.pop("grid", None)
+        rep = stage2_from_params(s2_cfg, seed=seed).run(m1, ev, l_ref=float(s1.l_ref_[ep]))
+        preds["stage2"] = rep.predictions_
+    return _rmse(ev, preds, metrics)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--params", default="params.yaml")
+    ap.add_argument("--archs", nargs="+", default=None)
+    ap.add_argument("--participants", nargs="+", default=None)
+    ap.add_argument("--stage1-only", action="store_true", help="skip the Stage 2 replays")
+    ap.add_argument("--no-scratch", action="store_true", help="skip the random-initialization control")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", default=None, help="also write the per-participant figures here")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    params = load_params(args.params)
+    exo_path, align_path = Path(params["data"]["interim_exo"]), Path(params["align"]["output"])
+    models_dir = Path(params["pretrain"].get("models_dir", "data/models/pretrained"))
+    for p in (exo_path, align_path):
+        if not p.is_file():
+            raise SystemExit(f"{p} missing: run the simulate, ingest_exo and align stages first")
+    exo = pd.read_parquet(exo_path)
+    rotations = json.loads(align_path.read_text())["participants"]
+    archs = args.archs or list(params["pretrain"]["archs"])
+    pids = args.participants or sorted(exo["participant"].unique())
+    inits = ["pretrained"] + ([] if args.no_scratch else ["scratch"])
+    rows = []
+    t0 = time.perf_counter()
+    jobs = [(a, p, i) for a in archs for i in inits for p in pids]
+    models = {}
+    for arch in archs:
+        path = models_dir / f"{arch}.pt"
+        if not path.is_file():
+            raise SystemExit(f"{path} missing: run the pretrain stage first")
+        models[arch] = load_checkpoint(path)[0].eval()
+    for arch, pid, init in tqdm(jobs, desc="difficulty", unit="run"):
+        frame = exo[exo["participant"] == pid].reset_index(drop=True)
+        r = run_one(arch=arch, frame=frame, rotation=rotations[pid], pretrained=models[arch], params=params,
+                    init=init, stage1_only=args.stage1_only)
+        rows.append({"arch": arch, "participant": pid, "init": init, **r})
+    table = pd.DataFrame(rows)
+    print(f"\n{len(pids)} participants ({', '.join(pids)}); {time.perf_counter() - t0:.0f} s; "
+          f"RMSE %GC, mean over participants (min-max)")
+
+    def cell(sub: pd.DataFrame, col: str) -> str:
+        if col not in sub or sub[col].isna().all():
+            return "-"
+        v = sub[col]
+        return f"{v.mean():5.2f} ({v.min():.2f}-{v.max():.2f})"
+
+    head = f"{'arch':12s} {'zero-shot aligned':>22s} {'Stage 1':>22s} {'Stage 1+2':>22s} " \
+           f"{'scratch S1':>22s} {'scratch S1+2':>22s}  ratio ZS/S1"
+    print(head)
+    for arch in archs:
+        pre = table[(table["arch"] == arch) & (table["init"] == "pretrained")]
+        scr = table[(table["arch"] == arch) & (table["init"] == "scratch")]
+        ratio = pre["baseline"].mean() / pre["stage1"].mean()
+        print(f"{arch:12s} {cell(pre, 'baseline'):>22s} {cell(pre, 'stage1'):>22s} {cell(pre, 'stage2'):>22s} "
+              f"{cell(scr, 'stage1'):>22s} {cell(scr, 'stage2'):>22s}  {ratio:5.2f}")
+        pp = PAPER.get(arch, {})
+        print(f"{'  paper':12s} {pp.get('zero_shot', '?'):>22s} {pp.get('stage1', '?'):>22s} "
+              f"{pp.get('stage2', '?'):>22s} {'-':>22s} {'-':>22s}")
+    print("\nper participant:")
+    with pd.option_context("display.width", 200):
+        print(table.round(2).to_string(index=False))
+    target = []
+    for arch in archs:
+        pre = table[(table["arch"] == arch) & (table["init"] == "pretrained")]
+        s1, zs = pre["stage1"].mean(), pre["baseline"].mean()
+        target.append(f"{arch}: zero-shot >= 2 x Stage 1 {'yes' if zs >= 2 * s1 else 'NO'}, "
+                      f"Stage 1 in [3, 5] {'yes' if 3 <= s1 <= 5 else 'NO'}")
+    print("\ntarget (issue 10): " + "; ".join(target))
+    if args.json:
+        Path(args.json).write_text(table.to_json(orient="records", indent=1))
+
+
+if __name__ == "__main__":
+    main()

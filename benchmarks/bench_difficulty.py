@@ -40,7 +40,7 @@ from gaittools.models import build_model
 from gaittools.models.checkpoint import load_checkpoint
 from gaittools.params import load_params
 from gaittools.personalize import prepare_participant
-from gaittools.stage1 import calibration_dataset, stage1_from_params
+from gaittools.stage1 import calibration_dataset, first_walking_trial, stage1_from_params
 from gaittools.stage2 import evaluation_dataset, predict_dataset, replay_samples, stage2_from_params
 
 PAPER: dict[str, dict[str, str]] = {
@@ -50,12 +50,17 @@ PAPER: dict[str, dict[str, str]] = {
 }
 
 
-def _rmse(ev, preds: dict[str, np.ndarray], metrics: dict) -> dict[str, float]:
+def _rmse(ev, preds: dict[str, np.ndarray], metrics: dict, calib_condition: str) -> dict[str, float]:
+    """Participant RMSE per stage, and Stage 1 / 1+2 on the calibration trial's condition vs the others."""
     samples = replay_samples(ev, preds, replay_index=np.zeros(len(ev), dtype=np.int64))
     out = {}
     for stage in preds:
-        _, part, _ = evaluate_predictions(samples[samples["stage"] == stage], **metrics)
+        cyc, part, _ = evaluate_predictions(samples[samples["stage"] == stage], **metrics)
         out[stage] = float(part.iloc[0]["rmse_pct"])
+        if stage != "baseline":
+            cond = cyc["trial"].astype(str).str.split("_").str[0]
+            out[f"{stage}_same_cond"] = float(cyc.loc[cond == calib_condition, "rmse_pct"].mean())
+            out[f"{stage}_other_cond"] = float(cyc.loc[cond != calib_condition, "rmse_pct"].mean())
     return out
 
 
@@ -92,7 +97,8 @@ def run_one(*, arch: str, frame: pd.DataFrame, rotation, pretrained: torch.nn.Mo
         s2_cfg.pop("grid", None)
         rep = stage2_from_params(s2_cfg, seed=seed).run(m1, ev, l_ref=float(s1.l_ref_[ep]))
         preds["stage2"] = rep.predictions_
-    return _rmse(ev, preds, metrics)
+    calib_trial, _ = first_walking_trial(prepared)
+    return _rmse(ev, preds, metrics, calib_trial.split("_")[0])
 
 
 def main() -> None:
@@ -153,6 +159,13 @@ def main() -> None:
         pp = PAPER.get(arch, {})
         print(f"{'  paper':12s} {pp.get('zero_shot', '?'):>22s} {pp.get('stage1', '?'):>22s} "
               f"{pp.get('stage2', '?'):>22s} {'-':>22s} {'-':>22s}")
+    print("\nStage 1 (pre-trained) on the calibration trial's condition (its later trials) vs the other two "
+          "(paper, S01 Stage 1+2: NA 3.15, PD 6.43, AIF 4.59):")
+    for arch in archs:
+        pre = table[(table["arch"] == arch) & (table["init"] == "pretrained")]
+        print(f"  {arch:12s} same {pre['stage1_same_cond'].mean():5.2f}  other {pre['stage1_other_cond'].mean():5.2f}"
+              + (f"   Stage 1+2 same {pre['stage2_same_cond'].mean():5.2f}  other {pre['stage2_other_cond'].mean():5.2f}"
+                 if "stage2_same_cond" in pre else ""))
     print("\nper participant:")
     with pd.option_context("display.width", 200):
         print(table.round(2).to_string(index=False))

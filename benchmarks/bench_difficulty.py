@@ -2,6 +2,7 @@
 
     PYTHONPATH=$PWD python benchmarks/bench_difficulty.py [--params params.yaml] [--archs lstm tcn transformer]
         [--participants S01 ...] [--stage1-only] [--no-scratch] [--threads 1]
+        [--ablation {kinematics,fsr,conditions,speed}]
 
 Per architecture, mean over participants of the participant-wise phase RMSE (%GC) on the evaluated
 cycles (every walking trial after the first; gaittools.stage2.evaluation_dataset):
@@ -18,7 +19,12 @@ Transformer 7.37 %GC; Stage 1 3.91 / 3.62 / 3.49; Stage 1+2 2.9–3.5 (Transform
 from-scratch control is a finding, not a target.
 
 Data: ``data.interim_exo``, ``align.output`` and ``<pretrain.models_dir>/<arch>.pt`` (all
-required: run the simulate, ingest_exo, align and pretrain stages first). Cost: one Stage 1 (30
+required: run the simulate, ingest_exo, align and pretrain stages first). ``--ablation`` switches
+one group of effects off, simulates that stroke cohort into a temporary folder, ingests and aligns
+it (with ``data.interim_nonan`` as the reference) and measures it the same way: ``kinematics``
+(per-cycle stance, timing and amplitude draws of peak extension/flexion), ``fsr`` (contact faults:
+flat-foot/forefoot, missed and doubled strikes), ``conditions`` (PD/AIF effects), ``speed``
+(between-trial speed). Cost: one Stage 1 (30
 epochs over ~1000 windows) and one replay per participant, architecture and initialization;
 ``--stage1-only`` skips the replays.
 """
@@ -101,6 +107,46 @@ def run_one(*, arch: str, frame: pd.DataFrame, rotation, pretrained: torch.nn.Mo
     return _rmse(ev, preds, metrics, calib_trial.split("_")[0])
 
 
+ABLATIONS: dict[str, dict[str, object]] = {
+    "kinematics": {"stroke.variability.stance_sd": [0, 0], "stroke.variability.ext_timing_sd": [0, 0],
+                   "stroke.variability.flex_timing_sd": [0, 0], "stroke.variability.ext_amp_cv": [0, 0],
+                   "stroke.variability.flex_amp_cv": [0, 0]},
+    "fsr": {"fsr.faults.flat_prob": [0, 0], "fsr.faults.forefoot_prob": [0, 0], "fsr.faults.weak_forefoot_extra": 0,
+            "fsr.faults.double_prob": [0, 0]},
+    "conditions": {"stroke.condition.response": [0, 0]},
+    "speed": {"stroke.trial.speed_sd": 0},
+}
+
+
+def ablated_cohort(params: dict, name: str, root: Path) -> dict:
+    """Params whose interim exo table and alignment are those of the cohort without effect group ``name``."""
+    import copy
+
+    from gaittools._atomic import write_json
+    from gaittools.align import alignment_document
+    from gaittools.ingest import ingest_exo
+    from gaittools.simulate import simulate_cohort
+
+    params = copy.deepcopy(params)
+    for key, value in ABLATIONS[name].items():
+        d = params["simulate"]
+        *path, last = key.split(".")
+        for k in path:
+            d = d[k]
+        d[last] = value
+    cfg = {**params["simulate"], "n_healthy": 0}
+    simulate_cohort(cfg, raw_nonan=root / "nonan", raw_exo=root / "exo", truth=root / "truth", seed=params["seed"])
+    exo = ingest_exo(root / "exo", params["ingest"]["exo"])
+    exo.to_parquet(root / "exo.parquet")
+    nonan = pd.read_parquet(params["data"]["interim_nonan"])
+    doc = alignment_document(nonan, exo, params["align"],
+                             min_pitch_corr=float(params["personalize"]["pitch"]["min_correlation"]))
+    write_json(root / "alignment.json", doc)
+    params["data"]["interim_exo"] = str(root / "exo.parquet")
+    params["align"]["output"] = str(root / "alignment.json")
+    return params
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--params", default="params.yaml")
@@ -110,9 +156,17 @@ def main() -> None:
     ap.add_argument("--no-scratch", action="store_true", help="skip the random-initialization control")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None, help="also write the per-participant figures here")
+    ap.add_argument("--ablation", choices=sorted(ABLATIONS), default=None,
+                    help="measure the cohort without this group of effects (simulated into a temporary folder)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     params = load_params(args.params)
+    if args.ablation:
+        import tempfile
+
+        tmp = Path(tempfile.mkdtemp(prefix=f"bench-difficulty-{args.ablation}-"))
+        params = ablated_cohort(params, args.ablation, tmp)
+        print(f"ablation {args.ablation}: {ABLATIONS[args.ablation]} (cohort in {tmp})")
     exo_path, align_path = Path(params["data"]["interim_exo"]), Path(params["align"]["output"])
     models_dir = Path(params["pretrain"].get("models_dir", "data/models/pretrained"))
     for p in (exo_path, align_path):

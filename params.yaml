@@ -336,6 +336,7 @@ stage1:
   sequence_training: true      # models with an exact sequence form (TCN): one pass over the trial per minibatch (gaittools.stage1)
   eval_batch_size: 256         # windows per eval forward (teacher, L_ref, LOSO scoring): the LSTM runs ~30 % faster than at 1024 on one thread
   grid:                        # the paper's LOSO candidates (one training per (lr, lambda), epochs nested)
+                               # (the committed metrics/ come from a reduced grid, see README "Figures")
     lr: [5.0e-5, 1.0e-4, 2.0e-4]
     lwf_lambda: [0.1, 0.2, 0.4, 0.8]
     epochs: [5, 10, 20, 30, 40, 50, 75]

@@ -28,7 +28,7 @@ legs, and every walking thigh extends through stance after heel strike and flexe
 The sagittal rate ``ω·p`` of the calibration cycles, averaged per phase bin (phase from the heel
 strikes), is correlated with the derivative of the healthy thigh-pitch curve
 (:data:`gaittools.conventions.HEALTHY_THIGH_PITCH_DEG`, from the real GaitPrint excerpt): with the
-right sign the correlation is strongly positive (the default cohort: 0.8–0.97), with the wrong one
+right sign the correlation is strongly positive (the default stroke cohort: 0.60–0.76, `dvc repro align`), with the wrong one
 equally negative. The rule is *conclusive* when ``|r| ≥ min_gait_corr`` and at least
 ``min_gait_agreement`` of the cycles, each correlated alone, agree; then ``p`` points to the body's
 right for either leg and the basis e_x = superior, e_y = right, e_z = anterior is the body frame.

@@ -36,7 +36,7 @@ import shutil
 import sys
 import tempfile
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -210,6 +210,22 @@ class Personalizer:
         sets ``participant_``, ``alignment_``, ``rotation_``, ``frame_``, ``pitch_``, ``stage1_``,
         ``stage1_model_``, ``l_ref_``, ``calibration_`` (in-sample RMSE of the pre-trained and the Stage 1
         model on the calibration windows). ``pretrained`` is not modified."""
+        return self._calibrate(frame, pretrained, rotation=rotation, name=name,
+                               stage1=lambda calib: stage1_from_params(dict(self.stage1 or {}),
+                                                                       seed=int(self.seed)).fit(pretrained, calib))
+
+    def adopt_stage1(self, frame: pd.DataFrame, pretrained: nn.Module, *, rotation: Any,
+                     stage1: Stage1Calibration, name: str = "table") -> Personalizer:
+        """As :meth:`calibrate`, with a Stage 1 calibration computed elsewhere (the LOSO study's
+        selected snapshot: ``stage1`` is a :class:`~gaittools.stage1.Stage1Calibration` whose
+        ``epochs_``, ``snapshots_``, ``l_ref_``, ``history_``, ``model_``, ``n_windows_``, ``n_cycles_``
+        are set, its largest epoch count the selected one). No training happens here."""
+        return self._calibrate(frame, pretrained, rotation=rotation, name=name, stage1=lambda calib: stage1)
+
+    def _calibrate(self, frame: pd.DataFrame, pretrained: nn.Module, *, rotation: Any, name: str,
+                   stage1: Callable[[Any], Stage1Calibration]) -> Personalizer:
+        """The shared body of :meth:`calibrate` and :meth:`adopt_stage1`: ``stage1`` maps the
+        calibration windows to the fitted (or adopted) Stage 1 calibration."""
         pitch_cfg = dict(self.pitch or {})
         unknown = sorted(set(pitch_cfg) - set(PITCH_KEYS))
         if unknown:
@@ -224,40 +240,12 @@ class Personalizer:
                                     dtype=np.float64)
         self.frame_, self.pitch_ = prepare_participant(frame, rotation=rotation, name=name, **pitch_cfg)
         calib = calibration_dataset(self.frame_, window=int(self.window), name=name)
-        self.stage1_ = stage1_from_params(dict(self.stage1 or {}), seed=int(self.seed)).fit(pretrained, calib)
+        self.stage1_ = stage1(calib)
         ep = _stage1_epochs(self.stage1_)
         self.stage1_model_ = self.stage1_.model_at(ep)
         self.l_ref_ = float(self.stage1_.l_ref_[ep])
         self.calibration_ = {
             "n_cycles": int(self.stage1_.n_cycles_),
-            "in_sample_rmse_pct": {k: _mean_cycle_rmse_of(m, calib) for k, m in
-                                   (("baseline", pretrained), ("stage1", self.stage1_model_))},
-        }
-        self.stage2_ = None
-        return self
-
-    def adopt_stage1(self, frame: pd.DataFrame, pretrained: nn.Module, *, rotation: Any,
-                     stage1: Stage1Calibration, name: str = "table") -> Personalizer:
-        """As :meth:`calibrate`, with a Stage 1 calibration computed elsewhere (the LOSO study's
-        selected snapshot: ``stage1`` is a :class:`~gaittools.stage1.Stage1Calibration` whose
-        ``epochs_``, ``snapshots_``, ``l_ref_``, ``history_``, ``model_``, ``n_windows_``, ``n_cycles_``
-        are set, its largest epoch count the selected one). No training happens here."""
-        pitch_cfg = dict(self.pitch or {})
-        pids = pd.unique(frame["participant"]) if "participant" in frame.columns else []
-        if len(pids) != 1:
-            raise PersonalizeError(f"{name}: expected one participant, got {sorted(map(str, pids))}")
-        self.participant_ = str(pids[0])
-        self._t_start = time.perf_counter()
-        self.alignment_ = rotation
-        self.rotation_ = np.asarray(rotation["R"] if isinstance(rotation, Mapping) else rotation, dtype=np.float64)
-        self.frame_, self.pitch_ = prepare_participant(frame, rotation=rotation, name=name, **pitch_cfg)
-        calib = calibration_dataset(self.frame_, window=int(self.window), name=name)
-        self.stage1_ = stage1
-        ep = _stage1_epochs(stage1)
-        self.stage1_model_ = stage1.model_at(ep)
-        self.l_ref_ = float(stage1.l_ref_[ep])
-        self.calibration_ = {
-            "n_cycles": int(stage1.n_cycles_),
             "in_sample_rmse_pct": {k: _mean_cycle_rmse_of(m, calib) for k, m in
                                    (("baseline", pretrained), ("stage1", self.stage1_model_))},
         }

@@ -83,3 +83,18 @@ def tiny_interim(tiny_raw, tiny_params):
         "nonan": ingest_nonan(tiny_raw["nonan"], tiny_params["ingest"]["nonan"]),
         "exo": ingest_exo(tiny_raw["exo"], tiny_params["ingest"]["exo"]),
     }
+
+
+@pytest.fixture(scope="session")
+def tcn_checkpoint(tmp_path_factory, tiny_params) -> Path:
+    """An untrained tiny TCN checkpoint (seeded): a valid `--checkpoint` for the command-line tests."""
+    import torch
+
+    from gaittools.models import build_model
+    from gaittools.models.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    model = build_model("tcn", **tiny_params["models"]["tcn"])
+    path = tmp_path_factory.mktemp("ckpt") / "tcn.pt"
+    save_checkpoint(path, model, arch="tcn", config=model.config, meta={"stage": "pretrain"})
+    return path

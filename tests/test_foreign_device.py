@@ -17,28 +17,14 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
 from gaittools.align import rotation_error_deg
 from gaittools.cli import main as cli_main
-from gaittools.models import build_model
-from gaittools.models.checkpoint import save_checkpoint
 
 ACC = ["acc_x_g", "acc_y_g", "acc_z_g"]
 GYR = ["gyr_x_dps", "gyr_y_dps", "gyr_z_dps"]
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory, tiny_params) -> Path:
-    import torch
-
-    torch.manual_seed(0)
-    model = build_model("tcn", **tiny_params["models"]["tcn"])
-    path = tmp_path_factory.mktemp("ckpt") / "tcn.pt"
-    save_checkpoint(path, model, arch="tcn", config=model.config, meta={"stage": "pretrain"})
-    return path
 
 
 def _foreign_device(src: Path, dst: Path, q: np.ndarray) -> None:
@@ -63,7 +49,7 @@ def _foreign_device(src: Path, dst: Path, q: np.ndarray) -> None:
         out.to_csv(dst / f.name, index=False)
 
 
-def test_a_foreign_device_with_no_settings_goes_through_personalize(tiny_raw, tiny_params, checkpoint, tmp_path,
+def test_a_foreign_device_with_no_settings_goes_through_personalize(tiny_raw, tiny_params, tcn_checkpoint, tmp_path,
                                                                      capsys):
     pid = "S04"
     q = Rotation.from_euler("zyx", [127.0, -38.0, 71.0], degrees=True).as_matrix()
@@ -77,7 +63,7 @@ def test_a_foreign_device_with_no_settings_goes_through_personalize(tiny_raw, ti
               "personalize": {**tiny_params["personalize"], "reference_alignment": "canonical"}}
     # the heel channel under another name is a clear error naming the file and the expected column
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
-    rc = cli_main(["personalize", "--checkpoint", str(checkpoint), "--participant-dir", str(folder),
+    rc = cli_main(["personalize", "--checkpoint", str(tcn_checkpoint), "--participant-dir", str(folder),
                    "--out", str(tmp_path / "bad"), "--params", str(tmp_path / "params.yaml")])
     err = capsys.readouterr().err
     assert rc == 2 and "fsr_heel" in err and any(f"{c}_T" in err for c in ("NA", "PD", "AIF")), err
@@ -86,7 +72,7 @@ def test_a_foreign_device_with_no_settings_goes_through_personalize(tiny_raw, ti
         t = pd.read_csv(f).rename(columns={"heel": "fsr_heel"})
         t.to_csv(f, index=False)
 
-    rc = cli_main(["personalize", "--checkpoint", str(checkpoint), "--participant-dir", str(folder),
+    rc = cli_main(["personalize", "--checkpoint", str(tcn_checkpoint), "--participant-dir", str(folder),
                    "--out", str(tmp_path / "run"), "--params", str(tmp_path / "params.yaml")])
     cap = capsys.readouterr()
     assert rc == 0, cap.err

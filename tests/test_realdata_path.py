@@ -11,22 +11,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 import yaml
 from scipy.spatial.transform import Rotation
 
 from gaittools.align import participant_rotations, rotation_error_deg
 from gaittools.cli import main as cli_main
-from gaittools.models import build_model
-from gaittools.models.checkpoint import save_checkpoint
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory, tiny_params) -> Path:
-    torch.manual_seed(0)
-    model = build_model("tcn", **tiny_params["models"]["tcn"])
-    path = tmp_path_factory.mktemp("ckpt") / "tcn.pt"
-    save_checkpoint(path, model, arch="tcn", config=model.config, meta={"stage": "pretrain"})
-    return path
 
 
 def test_random_device_orientations_on_either_leg_are_aligned_with_the_right_sign(tiny_raw, tiny_params):
@@ -80,19 +69,19 @@ def _run(args, capsys):
 
 
 def test_reference_alignment_resolves_against_the_params_file_and_is_required(
-        tiny_raw, checkpoint, params_dir, tmp_path, capsys, monkeypatch):
+        tiny_raw, tcn_checkpoint, params_dir, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)  # not the params file's folder
     out = tmp_path / "run"
-    rc, _, err = _run(["--checkpoint", checkpoint, "--participant-dir", tiny_raw["exo"] / "S04", "--out", out,
+    rc, _, err = _run(["--checkpoint", tcn_checkpoint, "--participant-dir", tiny_raw["exo"] / "S04", "--out", out,
                        "--params", params_dir / "params.yaml"], capsys)
     assert rc == 0, err
     assert str(params_dir / "ref.json") in json.loads((out / "report.json").read_text())["reference"]
     (params_dir / "ref.json").unlink()
-    rc, _, err = _run(["--checkpoint", checkpoint, "--participant-dir", tiny_raw["exo"] / "S04", "--out",
+    rc, _, err = _run(["--checkpoint", tcn_checkpoint, "--participant-dir", tiny_raw["exo"] / "S04", "--out",
                        tmp_path / "run2", "--params", params_dir / "params.yaml"], capsys)
     assert rc == 2 and "ref.json: reference alignment file not found" in err and "--reference canonical" in err
     assert not (tmp_path / "run2").exists()
-    rc, _, err = _run(["--checkpoint", checkpoint, "--participant-dir", tiny_raw["exo"] / "S04", "--out",
+    rc, _, err = _run(["--checkpoint", tcn_checkpoint, "--participant-dir", tiny_raw["exo"] / "S04", "--out",
                        tmp_path / "run3", "--params", params_dir / "params.yaml", "--reference", "canonical"], capsys)
     assert rc == 0, err
     assert "asked for explicitly" in json.loads((tmp_path / "run3" / "report.json").read_text())["reference"]
@@ -111,17 +100,17 @@ def _only_first_trial(tiny_raw, tmp_path, pid="S01") -> Path:
 
 
 def test_one_walking_trial_fails_before_training_or_calibrates_only(
-        tiny_raw, checkpoint, tmp_path, tiny_params, capsys):
+        tiny_raw, tcn_checkpoint, tmp_path, tiny_params, capsys):
     folder = _only_first_trial(tiny_raw, tmp_path)
     params = tmp_path / "params.yaml"
     params.write_text(yaml.safe_dump({**tiny_params, "personalize": {**tiny_params["personalize"],
                                                                      "reference_alignment": "canonical"}}))
     t0 = time.perf_counter()
-    rc, _, err = _run(["--checkpoint", checkpoint, "--participant-dir", folder, "--out", tmp_path / "o",
+    rc, _, err = _run(["--checkpoint", tcn_checkpoint, "--participant-dir", folder, "--out", tmp_path / "o",
                        "--params", params], capsys)
     assert rc == 2 and "1 walking trial(s)" in err and "--calibrate-only" in err
     assert time.perf_counter() - t0 < 30 and not (tmp_path / "o").exists()  # no training happened
-    rc, out, err = _run(["--checkpoint", checkpoint, "--participant-dir", folder, "--out", tmp_path / "c",
+    rc, out, err = _run(["--checkpoint", tcn_checkpoint, "--participant-dir", folder, "--out", tmp_path / "c",
                          "--params", params, "--calibrate-only"], capsys)
     assert rc == 0, err
     assert (tmp_path / "c" / "stage1.pt").is_file() and not (tmp_path / "c" / "samples.parquet").exists()
@@ -130,7 +119,7 @@ def test_one_walking_trial_fails_before_training_or_calibrates_only(
     assert "Stage 1 only" in (tmp_path / "c" / "report.md").read_text() and "calibrated" in out
 
 
-def test_no_static_trial_uses_standing_at_the_start_of_the_first_trial(tiny_raw, checkpoint, tmp_path,
+def test_no_static_trial_uses_standing_at_the_start_of_the_first_trial(tiny_raw, tcn_checkpoint, tmp_path,
                                                                       tiny_params, capsys):
     folder = tmp_path / "exo" / "S04"
     shutil.copytree(tiny_raw["exo"] / "S04", folder)
@@ -140,7 +129,7 @@ def test_no_static_trial_uses_standing_at_the_start_of_the_first_trial(tiny_raw,
     align = {**tiny_params["align"], "static": {"min_standing_s": 0.5, "max_gyro_rad_s": 0.3}}
     params.write_text(yaml.safe_dump({**tiny_params, "align": align,
                                       "personalize": {**tiny_params["personalize"], "reference_alignment": "canonical"}}))
-    rc, _, err = _run(["--checkpoint", checkpoint, "--participant-dir", folder, "--out", tmp_path / "o",
+    rc, _, err = _run(["--checkpoint", tcn_checkpoint, "--participant-dir", folder, "--out", tmp_path / "o",
                        "--params", params], capsys)
     assert rc == 0, err
     doc = json.loads((tmp_path / "o" / "alignment.json").read_text())

@@ -299,14 +299,27 @@ def test_duration_limits_the_replay_to_whole_cycles(frame, entry, tiny_params):
     assert full.schedule_.cycle_end[k - 1] == last < 1200
 
 
-def test_a_slow_worker_is_late_but_never_swaps_mid_cycle(frame, entry, tiny_params):
-    """Without pacing or waiting the loop outruns the worker: late updates, backlog, superseded ones;
-    the adapters still change only at cycle starts, never before t + 2."""
+def test_a_slow_worker_is_late_but_never_swaps_mid_cycle(frame, entry, tiny_params, monkeypatch):
+    """A worker slower than the loop (every update takes 0.3 s more, every step 1 ms more: about three
+    cycles per update whatever the machine): late updates, backlog, superseded ones; the adapters
+    still change only at cycle starts, never before t + 2."""
+    import time
+
+    from gaittools.runtime.worker import AdapterTrainer
+
+    process = AdapterTrainer.process
+
+    def slow_process(self, cycle):
+        time.sleep(0.3)
+        return process(self, cycle)
+
+    monkeypatch.setattr(AdapterTrainer, "process", slow_process)
     model = _model("transformer", tiny_params["models"]["transformer"], frame)
     s2 = {"policy": "every_cycle", "gamma": 1.0, "lr": 5e-3, "r": 4, "alpha": 8, "batch_size": 8, "seed": 3}
     run = ParticipantRun(participant="S01", arch="transformer", model=model, alignment=entry,
                          pitch_source="logged", time_constant_s=1.0, stage2=s2, l_ref=0.02, seed=3)
-    rep = RealtimeReplay(worker="thread", pacing=False, duration_s=None, warmup_s=0).run(run, frame)
+    rep = RealtimeReplay(worker="thread", pacing=False, duration_s=None, warmup_s=0).run(
+        run, frame, worker_hook=lambda *_: time.sleep(1e-3))
     steps = rep.steps_[rep.steps_["replay_index"] >= 0]
     per_cycle = steps.groupby("replay_index")["in_force"].nunique()
     assert (per_cycle == 1).all()  # never mid-cycle

@@ -174,6 +174,11 @@ class Kernel:
         """Frozen-prefix output of one window → (3,) float32 ``[sin, cos, τ̇]``."""
         raise NotImplementedError
 
+    def prepare(self) -> None:
+        """Idle-time work: everything the next :meth:`push` needs that does not depend on the next
+        sample (see the module docstring). Optional: ``push`` does what is left undone itself, with
+        the same result; calling it twice is a no-op."""
+
     def set_suffix_weights(self, weights: Mapping[str, np.ndarray]) -> None:
         """Swap in folded adapter weights (``{target: matrix}``, see :func:`fold_adapters`)."""
         unknown = sorted(set(weights) - set(self.suffix_targets))
@@ -229,6 +234,11 @@ class TCNKernel(Kernel):
                 "wd": _np(sd[p + "downsample.weight"][:, :, 0]) if p + "downsample.weight" in sd else None,
                 "bd": _np(sd[p + "downsample.bias"]) if p + "downsample.bias" in sd else None,
             })
+            blk_ = self.blocks[-1]  # the newest tap's columns, and the older taps' (prepare)
+            blk_["w1_old"] = np.ascontiguousarray(blk_["w1"][:, :(k - 1) * c_in])
+            blk_["w1_new"] = np.ascontiguousarray(blk_["w1"][:, (k - 1) * c_in:])
+            blk_["w2_old"] = np.ascontiguousarray(blk_["w2"][:, :(k - 1) * c_out])
+            blk_["w2_new"] = np.ascontiguousarray(blk_["w2"][:, (k - 1) * c_out:])
         self.receptive_field = int(model.receptive_field)
         self.channels = int(self.blocks[-1]["c_out"])
         self.prefix_shape = (self.channels,)
@@ -243,8 +253,29 @@ class TCNKernel(Kernel):
             b["xin"] = np.zeros((2 * b["span"], b["c_in"]), dtype=np.float32)
             b["y1"] = np.zeros((2 * b["span"], b["c_out"]), dtype=np.float32)
         self._pos = [0] * len(self.blocks)
+        self._ready = False  # prepare() has computed the partial sums of the next sample
+
+    def prepare(self) -> None:
+        """Per convolution, the partial sum of every tap but the newest (bias included) for the next
+        sample: the taps before it are known, so the next push does one (C_out, C_in) product each."""
+        if self._ready:
+            return
+        for i, b in enumerate(self.blocks):
+            span, d = b["span"], b["d"]
+            nxt = self._pos[i]  # where the next sample goes; its older taps are rows nxt+1 … nxt+span-1
+            s = nxt + 1
+            p1 = b["w1_old"] @ b["xin"][s:s + span - 1:d].ravel()
+            p1 += b["b1"]
+            b["p1"] = p1
+            p2 = b["w2_old"] @ b["y1"][s:s + span - 1:d].ravel()
+            p2 += b["b2"]
+            b["p2"] = p2
+        self._ready = True
 
     def push(self, x: np.ndarray) -> np.ndarray | None:
+        if not self._ready:
+            self.prepare()
+        self._ready = False
         z = self.normalize(x)
         for i, b in enumerate(self.blocks):
             span = b["span"]
@@ -252,20 +283,22 @@ class TCNKernel(Kernel):
             xin = b["xin"]
             xin[pos] = z
             xin[pos + span] = z
-            s = pos + 1  # the last `span` samples are xin[s : s + span], oldest first
-            taps = xin[s:s + span:b["d"]].ravel()
-            y1 = b["w1"] @ taps
-            y1 += b["b1"]
+            y1 = b["w1_new"] @ z
+            y1 += b["p1"]
             np.maximum(y1, 0.0, out=y1)
             ybuf = b["y1"]
             ybuf[pos] = y1
             ybuf[pos + span] = y1
-            y2 = b["w2"] @ ybuf[s:s + span:b["d"]].ravel()
-            y2 += b["b2"]
+            y2 = b["w2_new"] @ y1
+            y2 += b["p2"]
             np.maximum(y2, 0.0, out=y2)
-            res = z if b["wd"] is None else b["wd"] @ z + b["bd"]
-            z = y2 + res
-            np.maximum(z, 0.0, out=z)
+            if b["wd"] is None:
+                y2 += z
+            else:
+                y2 += b["wd"] @ z
+                y2 += b["bd"]
+            np.maximum(y2, 0.0, out=y2)
+            z = y2
             self._pos[i] = pos + 1 if pos + 1 < span else 0
         self.count_ += 1
         return z if self.count_ >= self.window else None
@@ -334,22 +367,65 @@ class LSTMKernel(Kernel):
         self._cat_t = [torch.from_numpy(a) for a in self._cat]
         self._g_t = torch.from_numpy(self._g)
         self._w_t = [torch.from_numpy(p["w_hhT"] if i == 0 else p["wT"]) for i, p in enumerate(self.layers)]
+        self._cat1 = np.zeros(2 * h, dtype=np.float32)
+        self._pending: tuple[np.ndarray, int] | None = None
 
     def push(self, x: np.ndarray) -> np.ndarray | None:
+        if self._pending is not None:  # the previous sample's lanes were not advanced in idle time
+            self.prepare()
         z = self.normalize(x)
-        w, h = self.window, self.hidden
+        u0 = self.layers[0]["w_ih"] @ z
+        u0 += self.layers[0]["b"]
+        w = self.window
         lane = self.count_ % w  # this lane starts its window at this sample: zero state
+        self._pending = (u0, lane)
+        self.count_ += 1
+        if self.count_ < w:
+            return None
+        # the critical path: ONLY the lane that completes its window with this sample (started w - 1
+        # samples ago) is advanced now; the other lanes wait for prepare() (in the idle time before
+        # the next sample). This lane is reset at the next sample, so it is not written back.
+        f = (lane + 1) % w
+        hh = self.hidden
+        below = None
+        for layer, p in enumerate(self.layers):
+            h_prev, c_prev = self._h[layer][f], self._c[layer][f]
+            if layer == 0:
+                g = h_prev @ p["w_hhT"]
+                g += u0
+            else:
+                cat = self._cat1
+                cat[:hh] = below
+                cat[hh:] = h_prev
+                g = cat @ p["wT"]
+                g += p["b"]
+            _sigmoid(g[:3 * hh], out=g[:3 * hh])
+            np.tanh(g[3 * hh:], out=g[3 * hh:])
+            c_new = g[hh:2 * hh] * c_prev
+            c_new += g[:hh] * g[3 * hh:]
+            below = np.tanh(c_new)
+            below *= g[2 * hh:3 * hh]
+        return below
+
+    def prepare(self) -> None:
+        """Advance every lane by the last pushed sample (one batched step per layer); a no-op when
+        already done. Idle-time work: :meth:`push` calls it first when the caller did not."""
+        if self._pending is None:
+            return
+        u0, lane = self._pending
+        self._pending = None
+        h = self.hidden
         below = None
         g = self._g_t
         # the (120, 4H) gate block runs through torch kernels on the arrays' memory: for this size
         # they are several times faster than numpy's (and obey torch.set_num_threads(1))
-        for layer, p in enumerate(self.layers):
+        for layer in range(self.n_layers):
             hs, cs = self._h_t[layer], self._c_t[layer]
             hs[lane] = 0.0
             cs[lane] = 0.0
             if layer == 0:
                 torch.mm(hs, self._w_t[0], out=g)
-                g += torch.from_numpy(p["w_ih"] @ z + p["b"])
+                g += torch.from_numpy(u0)
             else:
                 cat = self._cat_t[layer]
                 cat[:, :h] = below
@@ -361,10 +437,6 @@ class LSTMKernel(Kernel):
             torch.tanh(cs, out=hs)
             hs.mul_(g[:, 2 * h:3 * h])
             below = hs
-        self.count_ += 1
-        if self.count_ < w:
-            return None
-        return self._h[-1][(lane + 1) % w].copy()  # the lane started window - 1 samples ago
 
     def suffix(self, h: np.ndarray) -> np.ndarray:
         z = h
@@ -380,43 +452,74 @@ class LSTMKernel(Kernel):
 
 
 class TransformerKernel(Kernel):
-    """Transformer with per-patch input projections kept in a ring (numpy)."""
+    """Transformer with per-patch input projections kept in a ring (numpy; see the module docstring).
+
+    Every LayerNorm's affine part is folded into the frozen linear map that reads it (norm1 into the
+    q/k/v projections, norm2 into ``ff.linear1``, ``final_norm`` into ``head``) and the attention
+    scale 1/√d_head into the query projection, so a LayerNorm costs its standardization only; GELU's
+    erf runs through torch's vectorized kernel on the buffer's memory. Same arithmetic as the model up
+    to float rounding."""
 
     arch = "transformer"
 
     def __init__(self, model: nn.Module) -> None:
         sd = _strip_lora(model)
         super().__init__(window=model.window, mean=_norm_stats(sd)[0], std=_norm_stats(sd)[1])
-        self.d = int(model.d_model)
+        self.d = d = int(model.d_model)
         self.patch = int(model.patch)
         self.n_tokens = int(model.n_tokens)
         self.n_layers = len(model.layers)
         self.n_heads = int(model.layers[0].attn.n_heads)
-        self.d_head = self.d // self.n_heads
-        self.eps = float(model.final_norm.eps)
+        self.d_head = d // self.n_heads
+        self.d_ff = int(model.layers[0].ff.linear1.out_features)
         self.w_in = _np(sd["in_proj.weight"])
         self.b_in = _np(sd["in_proj.bias"])
         self.pe = _np(model.pos_encoding)
+        scale = 1.0 / math.sqrt(self.d_head)
         self.layers = []
         self._suffix_w = {}
-        for i in range(self.n_layers):
+        for i, layer in enumerate(model.layers):
             p = f"layers.{i}."
-            lay = {k: _np(sd[p + k]) for k in ("norm1.weight", "norm1.bias", "norm2.weight", "norm2.bias",
-                                               "attn.out_proj.bias", "ff.linear1.weight", "ff.linear1.bias",
-                                               "ff.linear2.bias")}
-            lay["wqkvT"] = np.ascontiguousarray(np.concatenate(
-                [_np(sd[p + f"attn.{n}_proj.weight"]) for n in ("q", "k", "v")], axis=0).T)
-            lay["bqkv"] = np.concatenate([_np(sd[p + f"attn.{n}_proj.bias"]) for n in ("q", "k", "v")])
-            lay["w1T"] = np.ascontiguousarray(lay.pop("ff.linear1.weight").T)
-            self.layers.append(lay)
+            g1, b1 = sd[p + "norm1.weight"].double(), sd[p + "norm1.bias"].double()
+            w = torch.cat([sd[p + f"attn.{n}_proj.weight"] for n in ("q", "k", "v")]).double()
+            b = torch.cat([sd[p + f"attn.{n}_proj.bias"] for n in ("q", "k", "v")]).double()
+            b = b + w @ b1  # LN(x)·Wᵀ + b = x̂·(W·diag γ)ᵀ + (b + W·β)
+            w = w * g1
+            w[:d] *= scale  # softmax(q·kᵀ/√d_head): the scale on q
+            b[:d] *= scale
+            g2, b2 = sd[p + "norm2.weight"].double(), sd[p + "norm2.bias"].double()
+            w1, bf1 = sd[p + "ff.linear1.weight"].double(), sd[p + "ff.linear1.bias"].double()
+            self.layers.append({
+                "wqkvT": _np(w.T.float()), "bqkv": _np(b.float()),
+                "eps1": float(layer.norm1.eps), "eps2": float(layer.norm2.eps),
+                "w1T": _np((w1 * g2).T.float()), "b1": _np((bf1 + w1 @ b2).float()),
+                "bo": _np(sd[p + "attn.out_proj.bias"]), "b2": _np(sd[p + "ff.linear2.bias"]),
+            })
             self._suffix_w[p + "attn.out_proj"] = _np(sd[p + "attn.out_proj.weight"])
             self._suffix_w[p + "ff.linear2"] = _np(sd[p + "ff.linear2.weight"])
-        self.fn_w, self.fn_b = _np(sd["final_norm.weight"]), _np(sd["final_norm.bias"])
-        self.head_w, self.head_b = _np(sd["head.weight"]), _np(sd["head.bias"])
+        gf, bfn = sd["final_norm.weight"].double(), sd["final_norm.bias"].double()
+        hw, hb = sd["head.weight"].double(), sd["head.bias"].double()
+        self.head_wT, self.head_b = _np((hw * gf).T.float()), _np((hb + hw @ bfn).float())
+        self.eps_f = float(model.final_norm.eps)
+        self._ones = np.full((d, 1), 1.0 / d, dtype=np.float32)  # row means as one product
+        self._t_ones = np.ones((self.n_tokens, 1), dtype=np.float32)
+        self._compute_w: dict[str, np.ndarray] = {}
+        for name, wt in self._suffix_w.items():
+            self._assign(name, wt)
         self.suffix_targets = tuple(self._suffix_w)
-        self.prefix_shape = ((self.n_tokens if self.n_layers > 1 else 1), 2 * self.d)
-        self.scale = np.float32(1.0 / math.sqrt(self.d_head))
+        self.prefix_shape = ((self.n_tokens if self.n_layers > 1 else 1), 2 * d)
+        # GELU buffers (rows: all tokens, or the last one) and their torch views for erf
+        self._gb = {n: np.zeros((n, self.d_ff), dtype=np.float32) for n in {self.n_tokens, 1}}
+        self._gb_t = {n: torch.from_numpy(a) for n, a in self._gb.items()}
         self.reset()
+
+    def _assign(self, name: str, w: np.ndarray) -> None:
+        self._suffix_w[name] = w
+        # kept transposed for row-vector products; ff.linear2 also absorbs GELU's factor 1/2
+        wt = np.ascontiguousarray(w.T)
+        if name.endswith("ff.linear2"):
+            wt *= np.float32(0.5)
+        self._compute_w[name] = wt
 
     def reset(self) -> None:
         super().reset()
@@ -425,17 +528,58 @@ class TransformerKernel(Kernel):
         self._tok = np.zeros((2 * w, self.d), dtype=np.float32)  # in_proj of the patch ending at t
         self._rp = 0
         self._tp = 0
+        self._e = np.zeros((self.n_tokens, self.d), dtype=np.float32)  # the window's layer-0 input
+        self._qkv = np.zeros((self.n_tokens, 3 * self.d), dtype=np.float32)  # its q | k | v rows
+        self._ready = False
+
+    def _std(self, x: np.ndarray, eps: float) -> np.ndarray:
+        """LayerNorm without its affine part (folded into the next product), on a new array."""
+        xc = x - x @ self._ones
+        var = (xc * xc) @ self._ones
+        var += eps
+        np.sqrt(var, out=var)
+        xc /= var
+        return xc
+
+    def _gelu_into(self, y: np.ndarray) -> np.ndarray:
+        """2·GELU(y) = y·(1 + erf(y/√2)) (the 1/2 is in ff.linear2's weights), in a buffer."""
+        buf = self._gb[y.shape[0]]
+        np.multiply(y, np.float32(1.0 / math.sqrt(2.0)), out=buf)
+        t = self._gb_t[y.shape[0]]
+        torch.erf(t, out=t)
+        buf += 1.0
+        buf *= y
+        return buf
 
     def _attend(self, q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """q (nq, d), k/v (n, d) → context (nq, d), per head."""
+        """q (nq, d) (already scaled), k/v (n, d) → context (nq, d), per head."""
         nh, dh = self.n_heads, self.d_head
         qh = q.reshape(q.shape[0], nh, dh).transpose(1, 0, 2)
         kh = k.reshape(k.shape[0], nh, dh).transpose(1, 2, 0)
         vh = v.reshape(v.shape[0], nh, dh).transpose(1, 0, 2)
-        att = _softmax((qh @ kh) * self.scale)
+        att = _softmax(qh @ kh)
         return (att @ vh).transpose(1, 0, 2).reshape(q.shape[0], self.d)
 
+    def prepare(self) -> None:
+        """The first layer's input (+ positional encoding), LayerNorm and q/k/v of the 29 tokens of
+        the next window that are already complete; the next push adds only its own token's row."""
+        if self._ready:
+            return
+        self._ready = True
+        if self.count_ + 1 < self.window:  # the next push returns no output
+            return
+        p, w = self.patch, self.window
+        ts = self._tp + 1  # the next window's earlier tokens: rows ts + p - 1, …, ts + w - p - 1 (step p)
+        e = self._e
+        np.add(self._tok[ts + p - 1:ts + w - p:p], self.pe[:-1], out=e[:-1])
+        lay = self.layers[0]
+        np.matmul(self._std(e[:-1], lay["eps1"]), lay["wqkvT"], out=self._qkv[:-1])
+        self._qkv[:-1] += lay["bqkv"]
+
     def push(self, x: np.ndarray) -> np.ndarray | None:
+        if not self._ready:
+            self.prepare()
+        self._ready = False
         z = self.normalize(x)
         p = self.patch
         self._raw[self._rp] = z
@@ -443,35 +587,39 @@ class TransformerKernel(Kernel):
         s = self._rp + 1
         self._rp = self._rp + 1 if self._rp + 1 < p else 0
         w = self.window
-        tok = self.w_in @ self._raw[s:s + p].ravel() + self.b_in
+        tok = self.w_in @ self._raw[s:s + p].ravel()
+        tok += self.b_in
         self._tok[self._tp] = tok
         self._tok[self._tp + w] = tok
-        ts = self._tp + 1
         self._tp = self._tp + 1 if self._tp + 1 < w else 0
         self.count_ += 1
         if self.count_ < w:
             return None
-        # the window's tokens end at t - 116, …, t - 4, t: every patch-th row of the last `window`
-        e = self._tok[ts + p - 1:ts + w:p] + self.pe
+        # the window's tokens end at t - 116, …, t - 4 (prepared) and t (this sample's token)
+        e = self._e
+        np.add(tok, self.pe[-1], out=e[-1])
         lay = self.layers[0]
-        zn = _layer_norm(e, lay["norm1.weight"], lay["norm1.bias"], self.eps)
+        qkv = self._qkv
+        np.matmul(self._std(e[-1:], lay["eps1"]), lay["wqkvT"], out=qkv[-1:])
+        qkv[-1] += lay["bqkv"]
         d = self.d
         if self.n_layers == 1:
-            qkv_k = zn @ lay["wqkvT"][:, d:] + lay["bqkv"][d:]
-            q = zn[-1:] @ lay["wqkvT"][:, :d] + lay["bqkv"][:d]
-            ctx = self._attend(q, qkv_k[:, :d], qkv_k[:, d:])
+            ctx = self._attend(qkv[-1:, :d], qkv[:, d:2 * d], qkv[:, 2 * d:])
             return np.concatenate([ctx, e[-1:]], axis=-1)
-        qkv = zn @ lay["wqkvT"] + lay["bqkv"]
         ctx = self._attend(qkv[:, :d], qkv[:, d:2 * d], qkv[:, 2 * d:])
         return np.concatenate([ctx, e], axis=-1)
 
     def _finish(self, i: int, ctx: np.ndarray, resid: np.ndarray) -> np.ndarray:
         lay = self.layers[i]
         p = f"layers.{i}."
-        z = resid + ctx @ self._suffix_w[p + "attn.out_proj"].T + lay["attn.out_proj.bias"]
-        y = _layer_norm(z, lay["norm2.weight"], lay["norm2.bias"], self.eps)
-        y = _gelu(y @ lay["w1T"] + lay["ff.linear1.bias"])
-        return z + y @ self._suffix_w[p + "ff.linear2"].T + lay["ff.linear2.bias"]
+        z = ctx @ self._compute_w[p + "attn.out_proj"]
+        z += resid
+        z += lay["bo"]
+        y = self._std(z, lay["eps2"]) @ lay["w1T"]
+        y += lay["b1"]
+        z += self._gelu_into(y) @ self._compute_w[p + "ff.linear2"]
+        z += lay["b2"]
+        return z
 
     def suffix(self, h: np.ndarray) -> np.ndarray:
         d = self.d
@@ -479,17 +627,20 @@ class TransformerKernel(Kernel):
         last = self.n_layers - 1
         for i in range(1, self.n_layers):
             lay = self.layers[i]
-            zn = _layer_norm(z, lay["norm1.weight"], lay["norm1.bias"], self.eps)
-            if i == last:
-                kv = zn @ lay["wqkvT"][:, d:] + lay["bqkv"][d:]
-                q = zn[-1:] @ lay["wqkvT"][:, :d] + lay["bqkv"][:d]
-                ctx = self._attend(q, kv[:, :d], kv[:, d:])
-                z = self._finish(i, ctx, z[-1:])
+            zn = self._std(z, lay["eps1"])
+            if i == last:  # only the last token's query, attention row and feed-forward
+                kv = zn @ lay["wqkvT"][:, d:]
+                kv += lay["bqkv"][d:]
+                q = zn[-1:] @ lay["wqkvT"][:, :d]
+                q += lay["bqkv"][:d]
+                z = self._finish(i, self._attend(q, kv[:, :d], kv[:, d:]), z[-1:])
             else:
-                qkv = zn @ lay["wqkvT"] + lay["bqkv"]
+                qkv = zn @ lay["wqkvT"]
+                qkv += lay["bqkv"]
                 z = self._finish(i, self._attend(qkv[:, :d], qkv[:, d:2 * d], qkv[:, 2 * d:]), z)
-        out = _layer_norm(z[-1], self.fn_w, self.fn_b, self.eps)
-        return self.head_w @ out + self.head_b
+        out = self._std(z[-1:], self.eps_f) @ self.head_wT
+        out += self.head_b
+        return out[0]
 
 
 NUMPY_KERNELS: dict[str, type[Kernel]] = {"tcn": TCNKernel, "lstm": LSTMKernel, "transformer": TransformerKernel}

@@ -167,6 +167,50 @@ def test_kernel_rejects_bad_weights_and_backends(frame):
         build_kernel(model, backend="tensorrt")
 
 
+@pytest.mark.parametrize("arch", ARCHS)
+def test_idle_time_work_changes_no_output(arch, frame, entry):
+    """prepare() and warm() between pushes (at random, with foreign samples for warm, before and
+    after the first full window, across a reset) leave every output equal to a plain push stream."""
+    prepared = rotate_channels(frame, entry)
+    model = _model(arch, STUDY_MODELS[arch], prepared)
+    x, _ = _trial_windows(prepared, "NA_T2")
+    plain = build_kernel(model, backend="numpy")
+    h_ref, y_ref = _kernel_outputs(plain, x)
+    k = build_kernel(model, backend="numpy")
+    rng = np.random.default_rng(4)
+    for _ in range(2):  # the second pass after reset(): a new trial
+        hs, ys = [], []
+        for t in range(x.shape[0]):
+            for _ in range(int(rng.integers(0, 3))):
+                if rng.random() < 0.5:
+                    k.prepare()
+                else:
+                    assert k.warm(rng.normal(size=7).astype(np.float32))
+            h = k.push(x[t].numpy())
+            if h is not None:
+                hs.append(h)
+                ys.append(k.suffix(h))
+        assert np.abs(np.stack(hs) - h_ref).max() == 0.0 and np.abs(np.stack(ys) - y_ref).max() == 0.0
+        k.reset()
+
+
+def test_estimator_warm_keeps_the_filter_state_and_the_outputs(frame, entry):
+    model = _model("lstm", STUDY_MODELS["lstm"], frame)
+    raw = frame.loc[frame["trial"] == "PD_T3", list(CHANNELS)].to_numpy(np.float64)
+    a = StreamingEstimator(alignment=entry, pitch_source="complementary").build(model)
+    b = StreamingEstimator(alignment=entry, pitch_source="complementary").build(model)
+    assert not b.warm()  # nothing to warm before the first sample
+    ya, yb = [], []
+    for i, r in enumerate(raw):
+        ya.append(a.step(r))
+        yb.append(b.step(r))
+        b.warm()
+        if i % 3 == 0:
+            b.prepare()
+    assert [e.tau for e in ya[119:]] == [e.tau for e in yb[119:]]
+    assert a._pitch.theta_ == b._pitch.theta_
+
+
 # --- the estimator ---------------------------------------------------------------------------
 def test_estimator_applies_alignment_pitch_and_matches_the_prepared_table(frame, entry):
     prepared, report = prepare_participant(frame, rotation=entry)

@@ -179,6 +179,31 @@ class Kernel:
         sample (see the module docstring). Optional: ``push`` does what is left undone itself, with
         the same result; calling it twice is a no-op."""
 
+    def _counters(self) -> tuple:
+        """The scalar state a :meth:`push` advances (its array writes go to slots the next push
+        overwrites, so restoring these undoes a push); None: the kernel cannot :meth:`warm`."""
+        return None
+
+    def _set_counters(self, saved: tuple) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def warm(self, x: np.ndarray) -> bool:
+        """Run :meth:`push` and :meth:`suffix` on ``x`` and undo the push: the next call finds the
+        code and the weights it touches in the caches (idle-time work before a sample is due;
+        :meth:`prepare` is done first). Leaves every later output unchanged (tested). False when the
+        kernel has no warm pass (the torch backends)."""
+        self.prepare()
+        saved = self._counters()
+        if saved is None:
+            return False
+        try:
+            h = self.push(x)
+            if h is not None:
+                self.suffix(h)
+        finally:
+            self._set_counters(saved)
+        return True
+
     def set_suffix_weights(self, weights: Mapping[str, np.ndarray]) -> None:
         """Swap in folded adapter weights (``{target: matrix}``, see :func:`fold_adapters`)."""
         unknown = sorted(set(weights) - set(self.suffix_targets))
@@ -254,6 +279,13 @@ class TCNKernel(Kernel):
             b["y1"] = np.zeros((2 * b["span"], b["c_out"]), dtype=np.float32)
         self._pos = [0] * len(self.blocks)
         self._ready = False  # prepare() has computed the partial sums of the next sample
+
+    def _counters(self) -> tuple:
+        return (self.count_, list(self._pos), self._ready)
+
+    def _set_counters(self, saved: tuple) -> None:
+        self.count_, pos, self._ready = saved
+        self._pos = list(pos)
 
     def prepare(self) -> None:
         """Per convolution, the partial sum of every tap but the newest (bias included) for the next
@@ -407,6 +439,12 @@ class LSTMKernel(Kernel):
             below *= g[2 * hh:3 * hh]
         return below
 
+    def _counters(self) -> tuple:
+        return (self.count_, self._pending)
+
+    def _set_counters(self, saved: tuple) -> None:
+        self.count_, self._pending = saved
+
     def prepare(self) -> None:
         """Advance every lane by the last pushed sample (one batched step per layer); a no-op when
         already done. Idle-time work: :meth:`push` calls it first when the caller did not."""
@@ -559,6 +597,12 @@ class TransformerKernel(Kernel):
         vh = v.reshape(v.shape[0], nh, dh).transpose(1, 0, 2)
         att = _softmax(qh @ kh)
         return (att @ vh).transpose(1, 0, 2).reshape(q.shape[0], self.d)
+
+    def _counters(self) -> tuple:
+        return (self.count_, self._rp, self._tp, self._ready)
+
+    def _set_counters(self, saved: tuple) -> None:
+        self.count_, self._rp, self._tp, self._ready = saved
 
     def prepare(self) -> None:
         """The first layer's input (+ positional encoding), LayerNorm and q/k/v of the 29 tokens of

@@ -148,6 +148,7 @@ class StreamingEstimator:
         self._last_gyr: np.ndarray | None = None
         self._last_pitch: float | None = None
         self._fallback = False
+        self._last_raw: np.ndarray | None = None
         self.prefix_: np.ndarray | None = None
 
     def offer(self, index: int, weights: Mapping[str, np.ndarray]) -> None:
@@ -169,6 +170,28 @@ class StreamingEstimator:
                 del self._offers[i]
             self.in_force_ = newest
         self.cycle_ = k
+
+    # --- idle time between samples -------------------------------------------------------------
+    def prepare(self) -> None:
+        """The idle-time work of the kernel for the next sample (:meth:`Kernel.prepare`: the LSTM's
+        other lanes, the TCN's older-tap sums, the Transformer's known tokens). Call it between
+        steps; a step finds it done, or does it first (inside its latency)."""
+        self.kernel_.prepare()
+
+    def warm(self) -> bool:
+        """Run the next step's code on the last sample and undo it (:meth:`Kernel.warm`, and the input
+        handling with its filter state restored): called just before a sample is due, the step then
+        finds its code and weights in the caches. Does :meth:`prepare` first; changes no output
+        (tested). False before the first step or for a kernel without a warm pass."""
+        if self._last_raw is None:
+            self.kernel_.prepare()
+            return False
+        saved = (self._pitch.theta_, self._last_acc, self._last_gyr, self._last_pitch, self._fallback)
+        try:
+            x, _, _ = self._prepare(self._last_raw)
+        finally:
+            self._pitch.theta_, self._last_acc, self._last_gyr, self._last_pitch, self._fallback = saved
+        return self.kernel_.warm(x)
 
     # --- the 100 Hz step ---------------------------------------------------------------------
     def _prepare(self, sample: Sequence[float] | np.ndarray | None) -> tuple[np.ndarray, bool, bool]:
@@ -219,6 +242,7 @@ class StreamingEstimator:
             self._swap(self._boundary)
             self._boundary = None
         x, held, fallback = self._prepare(sample)
+        self._last_raw = sample
         h = self.kernel_.push(x)
         self.prefix_ = h
         self.n_steps_ += 1

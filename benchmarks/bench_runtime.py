@@ -103,10 +103,18 @@ def bench_replay(params: dict, archs: list[str], args) -> None:
         return
     settings = timing_settings(params.get("timing"), duration_s=args.replay_s, backends=args.replay_backends,
                                worker=args.worker, load=True if args.load else None,
-                               rt_priority=args.rt_priority)
+                               rt_priority=args.rt_priority, idle_lead_s=args.idle_lead_s)
     if args.no_pacing:
         settings["pacing"] = False
     exo = pd.read_parquet(params["data"]["interim_exo"])
+    for idle in args.idle or [settings["idle"]]:
+        _replays(params, archs, args, {**settings, "idle": idle}, exo)
+
+
+def _replays(params, archs, args, settings, exo) -> None:
+    from gaittools.runtime.study import participants_of, time_architecture
+    from gaittools.runtime.timing import timing_table
+
     docs = {}
     for arch in archs:
         try:
@@ -115,7 +123,7 @@ def bench_replay(params: dict, archs: list[str], args) -> None:
             print(f"\nreplay {arch}: skipped ({exc})")
             continue
         print(f"\nreplay {arch}: {pids}, {args.replay_s} s each, worker {settings['worker']}, "
-              f"pacing {settings['pacing']}, load {settings['load'] or 'none'}")
+              f"pacing {settings['pacing']}, idle {settings['idle']}, load {settings['load'] or 'none'}")
         docs[arch] = time_architecture(arch, runs_dir=RUNS, exo=exo, alignment=params["align"]["output"],
                                        settings=settings, participants=pids, progress=False,
                                        stage2_overrides={"policy": args.policy} if args.policy else None)
@@ -137,6 +145,9 @@ def main() -> None:
     ap.add_argument("--no-pacing", action="store_true")
     ap.add_argument("--load", action="store_true", help="busy-loop the worker core during the replays")
     ap.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority of the inference thread")
+    ap.add_argument("--idle", nargs="+", default=None, choices=["warm", "prepare", "sleep"],
+                    help="idle policies to compare (default timing.idle)")
+    ap.add_argument("--idle-lead-s", type=float, default=None)
     ap.add_argument("--skip-latency", action="store_true")
     ap.add_argument("--skip-replay", action="store_true")
     args = ap.parse_args()

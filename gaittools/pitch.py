@@ -22,6 +22,8 @@ pitch output (mounting tilt) does not fail the check.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,11 +95,15 @@ class ComplementaryPitch:
         self.theta_: float | None = None
 
     def step(self, acc: np.ndarray, gyr: np.ndarray) -> float:
-        tilt = float(np.arctan2(acc[2], acc[0]))
+        return self.step_values(float(acc[0]), float(acc[2]), float(gyr[1]))
+
+    def step_values(self, acc_x: float, acc_z: float, gyr_y: float) -> float:
+        """:meth:`step` on the three values the filter reads (Python floats: no array overhead)."""
+        tilt = math.atan2(acc_z, acc_x)
         if self.theta_ is None:
             self.theta_ = tilt
         a = self._alpha
-        self.theta_ = a * (self.theta_ + float(gyr[1]) * self.dt_s) + (1.0 - a) * tilt
+        self.theta_ = a * (self.theta_ + gyr_y * self.dt_s) + (1.0 - a) * tilt
         return self.theta_
 
 

@@ -401,6 +401,8 @@ timing:
   pacing: false                # tiny: as fast as possible
   backends: [numpy]
   worker: thread
+  idle: warm
+  idle_lead_s: 0.002
   affinity: null
   rt_priority: null
   load: false

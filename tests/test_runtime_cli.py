@@ -151,7 +151,8 @@ def test_timing_settings_are_checked(tiny_params):
     assert timing_settings({"worker": "none"})["worker"] is None
     for bad, key in (({"speed": 1}, "unknown"), ({"backends": ["tensorrt"]}, "timing.backends"),
                      ({"duration_s": -1}, "timing.duration_s"), ({"affinity": [0]}, "timing.affinity"),
-                     ({"worker": "gpu"}, "timing.worker")):
+                     ({"worker": "gpu"}, "timing.worker"), ({"idle": "nap"}, "timing.idle"),
+                     ({"idle_lead_s": 0.01}, "timing.idle_lead_s")):
         with pytest.raises(ReplayError, match=key):
             timing_settings(bad)
     import yaml

@@ -122,6 +122,9 @@ class StreamingEstimator:
             raise EstimatorError(f"alignment: {exc}") from None
         self._a_acc = np.asarray(a_acc, dtype=np.float64)
         self._a_gyr = np.asarray(a_gyr, dtype=np.float64)
+        self._a6 = np.zeros((6, 6))  # both maps as one block-diagonal product
+        self._a6[0:3, 0:3] = self._a_acc
+        self._a6[3:6, 3:6] = self._a_gyr
         self.kernel_: Kernel = build_kernel(model, backend=self.backend)
         # the model mean in channel units: what a held channel falls back to before any finite sample
         self._mean = self.kernel_.mean.astype(np.float64)
@@ -196,6 +199,27 @@ class StreamingEstimator:
     # --- the 100 Hz step ---------------------------------------------------------------------
     def _prepare(self, sample: Sequence[float] | np.ndarray | None) -> tuple[np.ndarray, bool, bool]:
         """Aligned float32 (7,) input of the model, and the held / pitch-fallback flags."""
+        if sample is not None:  # the common case in few operations: 7 finite values
+            raw = np.asarray(sample, dtype=np.float64).reshape(-1)
+            # a sum is finite only if every value is (a huge finite sample that overflows it takes
+            # the checked path, which accepts it)
+            if raw.shape[0] == 7 and math.isfinite(float(raw.sum())):
+                x = np.empty(7, dtype=np.float32)
+                x[0:6] = self._a6.dot(raw[0:6])  # rounded to float32 as the offline table stores them
+                v = x.tolist()
+                theta = self._pitch.step_values(v[0], v[2], v[4])
+                if self.pitch_source == "complementary" or self._fallback:
+                    x[6] = theta
+                else:
+                    x[6] = raw[6]
+                self._last_acc = x[0:3].copy()
+                self._last_gyr = x[3:6].copy()
+                self._last_pitch = float(x[6])
+                return x, False, self._fallback and self.pitch_source != "complementary"
+        return self._prepare_checked(sample)
+
+    def _prepare_checked(self, sample: Sequence[float] | np.ndarray | None) -> tuple[np.ndarray, bool, bool]:
+        """:meth:`_prepare` of a sample with missing or non-finite values (held, pitch fallback)."""
         missing = sample is None
         if not missing:
             raw = np.asarray(sample, dtype=np.float64).reshape(-1)

@@ -59,6 +59,10 @@ class ReplayError(ValueError):
     """A run folder or table cannot be replayed (the message names the file, column or key)."""
 
 
+IDLE_POLICIES: tuple[str, ...] = ("warm", "prepare", "sleep")
+"""What the inference core does between steps (see :class:`RealtimeReplay`)."""
+
+
 # --- inputs ------------------------------------------------------------------------------------
 
 
@@ -256,6 +260,29 @@ class _Affinity:
             self.saved = None
 
 
+class _NoCyclicGC:
+    """Pause Python's cyclic garbage collector for the replay (what real-time Python loops do: a
+    collection, every few hundred allocations of containers, stalls the step it falls into by up to
+    milliseconds). Reference counting still frees everything the loop allocates; the objects alive
+    before the loop are frozen out of later collections, and the collector is restored afterwards."""
+
+    def __enter__(self):
+        import gc
+
+        self.was_enabled = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import gc
+
+        gc.unfreeze()
+        if self.was_enabled:
+            gc.enable()
+
+
 class RealtimeReplay:
     """Replay one participant (see the module docstring).
 
@@ -271,8 +298,14 @@ class RealtimeReplay:
     affinity : (inference core, worker core) or None (no pinning).
     recorder : optional live recorder (:class:`gaittools.runtime.live.LiveRecorder`).
     wait_timeout_s : longest wait for one result (wait mode, and for the results at the end).
-    spin_s : with pacing, busy-wait the last ``spin_s`` seconds before each tick instead of sleeping
-        (keeps the inference core awake; 0: sleep only).
+    idle : what the inference core does between steps (:data:`IDLE_POLICIES`): ``"warm"`` (default):
+        with pacing, sleep until ``idle_lead_s`` before the tick, do the estimator's idle-time work
+        (:meth:`StreamingEstimator.prepare`), then run warm passes (:meth:`StreamingEstimator.warm`)
+        while one still fits before the tick, and spin the rest: the step finds its code and weights
+        in the caches; ``"prepare"``: the idle-time work at ``idle_lead_s`` before the tick, then
+        spin; ``"sleep"``: sleep until the tick (the step does the idle-time work itself, inside its
+        latency). Without pacing, ``warm`` and ``prepare`` do the idle-time work right after each step.
+    idle_lead_s : how long before each tick the idle-time work starts (with pacing).
     rt_priority : give the inference thread the real-time FIFO scheduling policy at this priority
         (1-99) during the replay, so other processes cannot preempt a step (None: normal policy).
     progress : show a tqdm bar.
@@ -281,7 +314,12 @@ class RealtimeReplay:
     def __init__(self, *, backend: str = "numpy", worker: str | None = "process", pacing: bool = True,
                  duration_s: float | None = 60.0, warmup_s: float = 2.0, wait_for_updates: bool = False,
                  affinity: tuple[int, int] | None = None, recorder: Any = None, wait_timeout_s: float = 120.0,
-                 spin_s: float = 0.0, rt_priority: int | None = None, progress: bool = False) -> None:
+                 idle: str = "warm", idle_lead_s: float = 0.002, rt_priority: int | None = None,
+                 progress: bool = False) -> None:
+        if idle not in IDLE_POLICIES:
+            raise ReplayError(f"idle: expected one of {list(IDLE_POLICIES)}, got {idle!r}")
+        if not (isinstance(idle_lead_s, (int, float)) and 0.0 <= idle_lead_s < SAMPLE_PERIOD_S):
+            raise ReplayError(f"idle_lead_s: expected seconds in [0, {SAMPLE_PERIOD_S}), got {idle_lead_s!r}")
         self.backend = backend
         self.worker = worker
         self.pacing = pacing
@@ -291,7 +329,8 @@ class RealtimeReplay:
         self.affinity = affinity
         self.recorder = recorder
         self.wait_timeout_s = wait_timeout_s
-        self.spin_s = spin_s
+        self.idle = idle
+        self.idle_lead_s = float(idle_lead_s)
         self.rt_priority = rt_priority
         self.progress = progress
 
@@ -317,7 +356,7 @@ class RealtimeReplay:
             wk = make_worker(self.worker, spec).start()
         self.worker_ = wk
         try:
-            with _Affinity(infer_core, self.rt_priority):
+            with _Affinity(infer_core, self.rt_priority), _NoCyclicGC():
                 self._warm_up(est, sched)
                 self._loop(est, sched, wk, worker_hook)
         finally:
@@ -357,7 +396,12 @@ class RealtimeReplay:
         dropped = 0
         died_at: int | None = None
         period = SAMPLE_PERIOD_S
-        spin = float(self.spin_s)
+        lead = self.idle_lead_s
+        idle = self.idle
+        idle_ms = np.zeros(n)  # idle-time work (prepare + warm passes) before each step
+        warm_n = np.zeros(n, dtype=np.int64)  # warm passes before each step
+        busy_ms = np.zeros(n)  # the inference core awake in each period (from wake-up to the tick, + the step)
+        warm_mean = warm_est = 0.0  # a warm pass's mean and expected duration (with a margin)
         rec = self.recorder
 
         def drain() -> None:
@@ -396,11 +440,29 @@ class RealtimeReplay:
         for i in range(n):
             if self.pacing:
                 now = time.perf_counter()
-                if t_next - spin > now:
-                    time.sleep(t_next - spin - now)
-                while spin and time.perf_counter() < t_next:  # busy-wait the last spin_s seconds
-                    pass
-                tick_late_ms[i] = 1e3 * (time.perf_counter() - t_next)
+                wake = t_next - (lead if idle != "sleep" else 0.0)
+                if wake > now:
+                    time.sleep(wake - now)
+                t_wake = time.perf_counter()
+                if idle != "sleep":
+                    est.prepare()
+                    if idle == "warm":
+                        while True:
+                            t0 = time.perf_counter()
+                            if t0 + warm_est > t_next or not est.warm():
+                                break
+                            d = time.perf_counter() - t0
+                            # 1.5 × a running mean of the passes: one stalled pass does not stop warming
+                            warm_mean = d if warm_mean == 0.0 else 0.9 * warm_mean + 0.1 * d
+                            warm_est = 1.5 * warm_mean
+                            warm_n[i] += 1
+                    idle_ms[i] = 1e3 * (time.perf_counter() - t_wake)
+                    while time.perf_counter() < t_next:  # spin the rest (short)
+                        pass
+                t_tick = time.perf_counter()
+                tick_late_ms[i] = 1e3 * (t_tick - t_next)
+                busy_ms[i] = 1e3 * (t_tick - t_wake)
+            t_step = time.perf_counter()
             if i > 0 and sched.trial_code[i] != sched.trial_code[i - 1]:
                 est.reset()
             if i in start_of:
@@ -414,6 +476,10 @@ class RealtimeReplay:
                 est.start_cycle(k)
             e = est.step(sched.raw[i])
             lat[i] = e.latency_ms
+            if not self.pacing and idle != "sleep":
+                t0 = time.perf_counter()
+                est.prepare()
+                idle_ms[i] = 1e3 * (time.perf_counter() - t0)
             in_force[i] = e.in_force
             flags[i] = (e.valid, e.held, e.pitch_fallback)
             if e.valid:
@@ -434,6 +500,7 @@ class RealtimeReplay:
                 rec.on_step(i, e, sched)
                 if i in start_of:
                     rec.on_cycle_start(start_of[i], est.in_force_, sched, i)
+            busy_ms[i] += 1e3 * (time.perf_counter() - t_step)  # the step and the hand-over work after it
             if hook is not None:
                 hook(self, wk, i)
             t_next += period
@@ -453,6 +520,9 @@ class RealtimeReplay:
             rec.flush()
         self.latency_ms_ = lat
         self.tick_late_ms_ = tick_late_ms
+        self.idle_ms_ = idle_ms
+        self.warm_passes_ = warm_n
+        self.busy_ms_ = busy_ms
         ev = sched.valid
         self.predictions_ = out[ev]
         self.steps_ = sched.meta.assign(tau_hat=tau_hat, valid=flags[:, 0], held=flags[:, 1],

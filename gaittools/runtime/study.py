@@ -19,13 +19,15 @@ import pandas as pd
 
 from gaittools.runtime._kernels import BACKENDS
 from gaittools.runtime.load import BusyLoad
-from gaittools.runtime.replay import RealtimeReplay, ReplayError, load_run
+from gaittools.conventions import SAMPLE_PERIOD_S
+from gaittools.runtime.replay import IDLE_POLICIES, RealtimeReplay, ReplayError, load_run
 from gaittools.runtime.timing import machine, summarize
 from gaittools.runtime.worker import WORKER_KINDS
 
 SETTINGS_KEYS: dict[str, Any] = {
     "duration_s": 60.0, "warmup_s": 2.0, "pacing": True, "backends": ["numpy"], "worker": "process",
-    "affinity": [0, 1], "rt_priority": None, "load": False, "output": "metrics/timing"}
+    "idle": "warm", "idle_lead_s": 0.002, "affinity": [0, 1], "rt_priority": None, "load": False,
+    "output": "metrics/timing"}
 """Keys of the ``timing:`` params section and their defaults."""
 
 
@@ -49,6 +51,11 @@ def timing_settings(section: Mapping[str, Any] | None, **overrides: Any) -> dict
         raise ReplayError(f"timing.worker: expected one of {list(WORKER_KINDS)} or none, got {out['worker']!r}")
     if out["worker"] == "none":
         out["worker"] = None
+    if out["idle"] not in IDLE_POLICIES:
+        raise ReplayError(f"timing.idle: expected one of {list(IDLE_POLICIES)}, got {out['idle']!r}")
+    lead = out["idle_lead_s"]
+    if not (isinstance(lead, (int, float)) and not isinstance(lead, bool) and 0.0 <= lead < SAMPLE_PERIOD_S):
+        raise ReplayError(f"timing.idle_lead_s: expected seconds in [0, {SAMPLE_PERIOD_S}), got {lead!r}")
     aff = out["affinity"]
     if aff is not None and not (isinstance(aff, (list, tuple)) and len(aff) == 2 and all(isinstance(c, int) for c in aff)):
         raise ReplayError(f"timing.affinity: expected [inference core, worker core] or null, got {aff!r}")
@@ -98,8 +105,8 @@ def time_architecture(arch: str, *, runs_dir: str | Path, exo: pd.DataFrame, ali
         "arch": arch, "machine_dependent": True,
         "note": "wall-clock figures of this machine; not committed, not compared by dvc metrics diff",
         "machine": machine(),
-        "settings": {**{k: settings[k] for k in ("duration_s", "warmup_s", "pacing", "worker", "affinity",
-                                                 "rt_priority", "load")},
+        "settings": {**{k: settings[k] for k in ("duration_s", "warmup_s", "pacing", "worker", "idle",
+                                                 "idle_lead_s", "affinity", "rt_priority", "load")},
                      "participants": len(pids)},
         "stage2_config": {pid: r.stage2 for pid, r in runs.items()},
         "backends": {},
@@ -112,6 +119,7 @@ def time_architecture(arch: str, *, runs_dir: str | Path, exo: pd.DataFrame, ali
             for pid in tqdm(pids, desc=f"timing {arch} {backend}", disable=not progress):
                 rep = RealtimeReplay(backend=backend, worker=settings["worker"], pacing=settings["pacing"],
                                      duration_s=settings["duration_s"], warmup_s=settings["warmup_s"],
+                                     idle=settings["idle"], idle_lead_s=float(settings["idle_lead_s"]),
                                      affinity=None if aff is None else (int(aff[0]), int(aff[1])),
                                      rt_priority=settings["rt_priority"]).run(runs[pid], frames[pid])
                 per[pid] = rep.stats_

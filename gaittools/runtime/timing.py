@@ -1,7 +1,12 @@
 """Timing figures of concurrent inference and adaptation (the paper's timing table).
 
 Per participant (:func:`participant_stats`): inference latency mean / p50 / p99 / max over the
-measured steps (after the warm-up), deadline misses (latency > :data:`gaittools.conventions.DEADLINE_MS`),
+measured steps (after the warm-up; the estimator's ``step`` call: one raw sample in, one estimate
+out), the sample-to-estimate time (the step's start lateness behind its 10 ms tick, from OS wake-up
+or idle-time work that overran, plus its latency), deadline misses (sample-to-estimate >
+:data:`gaittools.conventions.DEADLINE_MS`), the idle-time work between steps (``prepare`` and warm
+passes, see :class:`gaittools.runtime.replay.RealtimeReplay`) and how busy the inference core was
+(awake time per 10 ms period, idle-time work included),
 the adaptation time of every triggered update (measured on the worker, from receiving the cycle to
 publishing its result), skipped updates (rejected: non-finite; superseded: a later update was due at
 the same cycle start, so this one was never served alone), late updates (not back by the start of
@@ -26,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from gaittools.conventions import DEADLINE_MS
+from gaittools.conventions import DEADLINE_MS, SAMPLE_PERIOD_S
 
 
 def _f(x: Any) -> float | None:
@@ -54,12 +59,25 @@ def participant_stats(replay: Any) -> dict[str, Any]:
     late = int(u["received_late"].sum()) if len(u) else 0
     applied_late = int(u["applied_late"].sum()) if len(u) else 0
     err = replay.worker_error_
+    late_start = np.maximum(np.asarray(replay.tick_late_ms_, dtype=np.float64), 0.0)
+    s2e = late_start + lat
+    idle = np.asarray(getattr(replay, "idle_ms_", np.zeros(0)), dtype=np.float64)
+    busy = np.asarray(getattr(replay, "busy_ms_", np.zeros(0)), dtype=np.float64)
+    warm = np.asarray(getattr(replay, "warm_passes_", np.zeros(0)), dtype=np.float64)
+    period_ms = 1e3 * SAMPLE_PERIOD_S
     return {
         "steps": int(lat.size),
         "inference_ms": {"mean": _f(lat.mean()) if lat.size else None, "p50": _pct(lat, 50), "p99": _pct(lat, 99),
                          "max": _f(lat.max()) if lat.size else None},
-        "misses": int((lat > DEADLINE_MS).sum()),
+        "sample_to_estimate_ms": {"mean": _f(s2e.mean()) if s2e.size else None, "p99": _pct(s2e, 99),
+                                  "max": _f(s2e.max()) if s2e.size else None},
+        "misses": int((s2e > DEADLINE_MS).sum()),
         "tick_late_ms_p99": _pct(np.asarray(replay.tick_late_ms_), 99),
+        "idle": {"policy": getattr(replay, "idle", None), "lead_ms": 1e3 * float(getattr(replay, "idle_lead_s", 0.0)),
+                 "work_ms_mean": _f(idle.mean()) if idle.size else None, "work_ms_p99": _pct(idle, 99),
+                 "warm_passes_mean": _f(warm.mean()) if warm.size else None},
+        "busy_pct": {"mean": _f(100.0 * busy.mean() / period_ms) if busy.size else None,
+                     "p99": _f(100.0 * np.percentile(busy, 99) / period_ms) if busy.size else None},
         "cycles": len(replay.cycles_),
         "updates": {"triggered": triggered, "applied": applied, "rejected": rejected, "superseded": superseded,
                     "skipped": rejected + superseded, "late": late, "applied_late": applied_late,
@@ -97,6 +115,9 @@ def summarize(per_participant: Mapping[str, Mapping[str, Any]]) -> dict[str, Any
         "inference_mean_ms": _mean_sd([p["inference_ms"]["mean"] for p in ps]),
         "inference_p99_ms": _mean_sd([p["inference_ms"]["p99"] for p in ps]),
         "inference_max_ms": _f(max((p["inference_ms"]["max"] or 0.0) for p in ps)) if ps else None,
+        "sample_to_estimate_p99_ms": _mean_sd([p.get("sample_to_estimate_ms", {}).get("p99") for p in ps]),
+        "idle_work_ms": _mean_sd([p.get("idle", {}).get("work_ms_mean") for p in ps]),
+        "busy_pct": _mean_sd([p.get("busy_pct", {}).get("mean") for p in ps]),
         "steps": int(steps),
         "misses": int(misses),
         "miss_pct": _f(100.0 * misses / steps) if steps else None,
@@ -141,12 +162,17 @@ def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
         "# Concurrent 100 Hz inference and Stage 2 adaptation timing",
         "",
         "Machine-dependent figures (not committed, not compared by `dvc metrics diff`). Inference values",
-        "are summarized across participants (mean ± SD of the per-participant mean and p99); the miss rate",
-        f"is pooled (latency > {DEADLINE_MS:g} ms); adaptation times are pooled across triggered updates.",
+        "are summarized across participants (mean ± SD of the per-participant mean and p99): the latency of",
+        "the estimator's step (one raw sample in, one estimate out) and the sample-to-estimate time (the",
+        "step's lateness behind its 10 ms tick plus its latency); the miss rate is pooled (sample-to-estimate",
+        f"> {DEADLINE_MS:g} ms). Idle work: the estimator's idle-time work before each step (the deferred",
+        "part of the kernel and the warm passes, `timing.idle`), per step; Core busy: the inference core's",
+        "awake share of each 10 ms period. Adaptation times are pooled across triggered updates.",
         "",
-        "| Model | Backend | Worker | Mean (ms) | p99 (ms) | Miss (%) | Adapt. mean (ms) | Adapt. p99 | "
-        "Adapt. max | Updates | Skipped (rej./sup.) | Late | Backlog |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| Model | Backend | Worker | Mean (ms) | p99 (ms) | Sample→estimate p99 (ms) | Miss (%) | "
+        "Idle work (ms) | Core busy (%) | Adapt. mean (ms) | Adapt. p99 | Adapt. max | Updates | "
+        "Skipped (rej./sup.) | Late | Backlog |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     notes = []
     for arch, doc in docs.items():
@@ -157,7 +183,9 @@ def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
             lines.append(
                 f"| {ARCH_NAMES.get(arch, arch)} | {backend} | {doc.get('settings', {}).get('worker', '?')} | "
                 f"{_pm(s['inference_mean_ms'], '.3f')} | {_pm(s['inference_p99_ms'], '.3f')} | "
-                f"{_v(s['miss_pct'], '.2f')} | {_pm(a, '.1f')} | {_v(a['p99'])} | {_v(a['max'])} | "
+                f"{_pm(s.get('sample_to_estimate_p99_ms', {}), '.3f')} | "
+                f"{_v(s['miss_pct'], '.2f')} | {_pm(s.get('idle_work_ms', {}), '.3f')} | "
+                f"{_pm(s.get('busy_pct', {}), '.1f')} | {_pm(a, '.1f')} | {_v(a['p99'])} | {_v(a['max'])} | "
                 f"{up['triggered']} | {up['skipped']} ({up['rejected']}/{up['superseded']}) | {up['late']} | "
                 f"{s['backlog_max']} |")
         st = doc.get("settings", {})
@@ -165,6 +193,7 @@ def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
         notes.append(f"- {ARCH_NAMES.get(arch, arch)}: {st.get('participants', '?')} participants, "
                      f"{'whole replay' if st.get('duration_s') is None else str(st.get('duration_s')) + ' s each'}, "
                      f"pacing {'100 Hz' if st.get('pacing') else 'off'}, warm-up {st.get('warmup_s')} s, "
+                     f"idle {st.get('idle', '?')} (lead {st.get('idle_lead_s', '?')} s), "
                      f"affinity {st.get('affinity')}, real-time priority {st.get('rt_priority') or 'none'}, "
                      f"load {st.get('load') or 'none'}; {m.get('cpu')} "
                      f"({m.get('usable_cores')} usable cores, load average at start {m.get('load_average')}).")

@@ -4,6 +4,7 @@
         [--latency-steps 3000] [--backends window torch torchscript numpy]
         [--replay-s 10] [--participants 2] [--worker process] [--replay-backends numpy]
         [--policy every_cycle] [--no-pacing] [--load] [--rt-priority 10] [--skip-latency] [--skip-replay]
+        [--idle warm prepare sleep] [--idle-lead-s 0.002]
 
 1. Per-call latency of one estimator step (single thread, unpaced, after 200 warm-up steps), per
    architecture and kernel backend: ``window`` (the model's own whole-window forward per call, eager
@@ -15,7 +16,9 @@
 2. A short concurrent replay per architecture (the timing stage's code on the first ``--participants``
    run folders, ``--replay-s`` seconds each, 100 Hz pacing, the adaptation worker on the other core) and
    the timing table. ``--load`` busy-loops the worker core (the "loaded second core" figures);
-   ``--policy every_cycle`` makes every cycle update (worst case for the worker).
+   ``--policy every_cycle`` makes every cycle update (worst case for the worker); ``--idle`` replays
+   once per idle policy (``timing.idle``: warm passes before each tick, idle-time work only, or plain
+   sleep) for a side-by-side table; ``--idle-lead-s`` how long before each tick the core wakes.
 
 Run it on an otherwise idle machine for figures you report; say when it was shared.
 """
@@ -91,12 +94,7 @@ def bench_latency(params: dict, archs: list[str], backends: list[str], steps: in
 
 
 def bench_replay(params: dict, archs: list[str], args) -> None:
-    from gaittools.runtime.study import (
-        participants_of,
-        time_architecture,
-        timing_settings,
-    )
-    from gaittools.runtime.timing import timing_table
+    from gaittools.runtime.study import timing_settings
 
     if not Path(params["data"]["interim_exo"]).is_file():
         print(f"\nreplay: skipped ({params['data']['interim_exo']} missing; run dvc repro personalize first)")

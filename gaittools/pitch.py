@@ -23,7 +23,6 @@ pitch output (mounting tilt) does not fail the check.
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 
 import numpy as np

@@ -4,20 +4,31 @@ A kernel turns ONE normalized-input sample into the frozen-prefix output of the 
 it (:meth:`push`), then the adapted suffix into ``[sin, cos, τ̇]`` (:meth:`suffix`). ``push`` returns
 ``None`` until a full ``window`` of samples has been pushed since :meth:`reset` (a new trial). The
 results equal ``model.frozen_prefix(window)`` / ``model.adapted_suffix(h)`` of the windowed model
-to float rounding (tested within 1e-5 over whole trials):
+to float rounding (tested within 1e-5 over whole trials).
+
+Idle-time work: :meth:`prepare` does, between samples, everything the next ``push`` needs that
+does not depend on the next sample, so that ``push`` (the latency a sample sees) does only the rest;
+``push`` does whatever ``prepare`` left undone itself, with bit-identical results. :meth:`warm` runs
+the next push's code on a given sample and undoes it (the counters restored; its array writes fall
+on ring slots the next push overwrites), so the code and weights are in the caches when the sample
+arrives. Per architecture:
 
 - **TCN** (:class:`TCNKernel`): per block, ring buffers of the block input and of the first
   convolution's output, each ``(kernel_size - 1) · dilation + 1`` samples long; one new column per
   convolution per sample (the causal convolutions never read beyond their taps, and the receptive
   field, 113 samples for the default, fits the 120-sample window, so the column equals the
-  windowed model's value at the last sample).
+  windowed model's value at the last sample). ``prepare``: every convolution's partial sum over its
+  older taps (bias included); ``push``: one (C_out, C_in) product per convolution for the newest tap.
 - **LSTM** (:class:`LSTMKernel`): the windowed model restarts from a zero state at the window's first
   sample, so the state of window t cannot be obtained from window t - 1's. Exact shortcut: 120
   *lanes*, lane ``k`` started (zero state) at the sample ``k`` mod 120 and advanced by every later
   sample; every sample advances all lanes in ONE batched step per layer (a (120, ·) × (·, 4H)
   matrix product instead of 120 sequential (1, ·) products), and the lane started 119 samples ago
   has then consumed exactly the window: its top hidden state is the window's output. The first
-  layer's input projection is shared by all lanes (computed once per sample).
+  layer's input projection is shared by all lanes (computed once per sample). ``push`` advances
+  ONLY the lane that completes its window (two 1-row cell steps, not written back: that lane
+  restarts at the next sample) and returns its output; ``prepare`` advances the other lanes (the
+  batched step, ~12 MFLOP a sample: the LSTM's whole arithmetic leaves the critical path).
 - **Transformer** (:class:`TransformerKernel`): a window's tokens are its 30 non-overlapping
   4-sample patches, so the patch ending at sample t is a token of every window ending at t, t + 4,
   …, t + 116; its input projection ``in_proj`` is computed once, when its last sample arrives, and
@@ -26,19 +37,23 @@ to float rounding (tested within 1e-5 over whole trials):
   window t + 4, with another encoding added), and LayerNorm is not linear, so no key or value of
   any layer can be reused across windows: the first layer runs on all 30 tokens (the last layer
   needs every token's key and value), and the last layer only on the last token's query, attention
-  row, feed-forward and read-out (what the model's own forward does).
+  row, feed-forward and read-out (what the model's own forward does). ``prepare``: the 29 tokens of
+  the next window that are complete (encoding added, LayerNorm, q/k/v); ``push``: the new token's
+  row, then the rest. The LayerNorm affines and the attention scale are folded into the frozen
+  products that read them; GELU's erf runs through torch's vectorized kernel on the buffer.
 
 Adapters: the kernels hold FOLDED suffix weights (``W + (α/r)·B·A`` of every LoRA target,
 :func:`fold_adapters`), swapped in by :meth:`set_suffix_weights` between samples.
 
 Backends: ``numpy`` (float32 arrays, one call per small product: Python/torch call overhead, not
 arithmetic, is what a step costs; where a torch kernel on the same memory is faster it is used
-without a copy: the LSTM lanes' (120, 4H) gate block, LayerNorm), ``torch`` (the same algorithms with
+without a copy: the LSTM lanes' (120, 4H) gate block, erf), ``torch`` (the same algorithms with
 eager torch ops), ``torchscript`` (the torch prefix step compiled with ``torch.jit.script`` and frozen
 with ``torch.jit.freeze``, the CPU analogue of the paper's split: fixed layers exported, the adapted
 suffix in eager PyTorch) and ``window`` (the model's own whole-window ``frozen_prefix`` per call, the
-reference). Measured per call (benchmarks/bench_runtime.py), numpy is the fastest for every
-architecture, torchscript is faster than eager torch.
+reference; the torch backends have no idle-time work or warm pass). Measured per call
+(benchmarks/bench_runtime.py), numpy is the fastest for every architecture, torchscript is faster
+than eager torch.
 """
 
 from __future__ import annotations
@@ -50,7 +65,6 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy.special import erf
 from torch import nn
 
 BACKENDS: tuple[str, ...] = ("numpy", "torch", "torchscript")
@@ -106,23 +120,6 @@ def _sigmoid(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     y *= 0.5
     y += 0.5
     return y
-
-
-def _layer_norm(x: np.ndarray, w: np.ndarray, b: np.ndarray, eps: float) -> np.ndarray:
-    """LayerNorm over the last axis: torch's own kernel on zero-copy views (one call; faster here
-    than the seven numpy operations it replaces, and the model's exact arithmetic)."""
-    return F.layer_norm(torch.from_numpy(x), (x.shape[-1],), torch.from_numpy(w), torch.from_numpy(b),
-                        eps).numpy()
-
-
-def _gelu(x: np.ndarray) -> np.ndarray:
-    """Exact (erf) GELU, as torch's default: 0.5 · x · (1 + erf(x / √2)), in place on a new array."""
-    t = x * np.float32(1.0 / math.sqrt(2.0))
-    erf(t, out=t)
-    t += 1.0
-    t *= x
-    t *= 0.5
-    return t
 
 
 def _softmax(x: np.ndarray) -> np.ndarray:

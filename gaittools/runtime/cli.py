@@ -122,6 +122,7 @@ def run_cli(args: argparse.Namespace) -> int:
         rep = RealtimeReplay(backend=args.backend or st["backends"][0], worker=worker, pacing=pacing,
                              duration_s=duration, warmup_s=st["warmup_s"] if args.warmup is None else args.warmup,
                              wait_for_updates=bool(args.verify), affinity=None if aff is None else tuple(aff),
+                             idle=st["idle"], idle_lead_s=float(st["idle_lead_s"]),
                              rt_priority=st["rt_priority"] if args.rt_priority is None else args.rt_priority,
                              recorder=rec, progress=True).run(run, frame)
     s = rep.stats_

@@ -17,10 +17,15 @@ from typing import Any
 
 import pandas as pd
 
+from gaittools.conventions import SAMPLE_PERIOD_S
 from gaittools.runtime._kernels import BACKENDS
 from gaittools.runtime.load import BusyLoad
-from gaittools.conventions import SAMPLE_PERIOD_S
-from gaittools.runtime.replay import IDLE_POLICIES, RealtimeReplay, ReplayError, load_run
+from gaittools.runtime.replay import (
+    IDLE_POLICIES,
+    RealtimeReplay,
+    ReplayError,
+    load_run,
+)
 from gaittools.runtime.timing import machine, summarize
 from gaittools.runtime.worker import WORKER_KINDS
 

@@ -10,7 +10,8 @@
    architecture and kernel backend: ``window`` (the model's own whole-window forward per call, eager
    PyTorch: today's path), ``torch`` (the exact incremental form in eager torch ops), ``torchscript``
    (its frozen prefix compiled and frozen), ``numpy`` (the incremental form in numpy, adapters folded):
-   median / p99 / max in µs. Inputs: the Stage 1 model and samples of a study run folder when there is
+   median / p99 / max in µs; ``numpy+prepare`` times the step with the kernel's idle-time work done
+   before it (and prints that work's median apart), as the paced replay runs it. Inputs: the Stage 1 model and samples of a study run folder when there is
    one (data/runs/personalize/<arch>/<pid>), else an untrained ``models.<arch>`` on random samples (the
    cost does not depend on the weights).
 2. A short concurrent replay per architecture (the timing stage's code on the first ``--participants``
@@ -76,20 +77,30 @@ def bench_latency(params: dict, archs: list[str], backends: list[str], steps: in
         print(f"\n{arch}: {src}")
         n = min(steps + 200, x.shape[0])
         for backend in backends:
-            k = build_kernel(model, backend=backend)
-            ts = np.empty(n)
-            for i in range(n):
-                t0 = time.perf_counter()
-                h = k.push(x[i])
-                if h is not None:
-                    k.suffix(h)
-                ts[i] = time.perf_counter() - t0
-            us = 1e6 * ts[200:]
-            rows.append({"arch": arch, "backend": backend, "median_us": np.median(us),
-                         "p99_us": np.percentile(us, 99), "max_us": us.max(), "steps": us.size})
-            r = rows[-1]
-            print(f"  {backend:12s} median {r['median_us']:8.1f} µs   p99 {r['p99_us']:8.1f} µs   "
-                  f"max {r['max_us']:9.1f} µs   ({r['steps']} steps)")
+            for split in ((False, True) if backend == "numpy" else (False,)):
+                k = build_kernel(model, backend=backend)
+                ts = np.empty(n)
+                tp = np.zeros(n)
+                for i in range(n):
+                    if split:  # the idle-time work before the sample, timed apart
+                        t0 = time.perf_counter()
+                        k.prepare()
+                        tp[i] = time.perf_counter() - t0
+                    t0 = time.perf_counter()
+                    h = k.push(x[i])
+                    if h is not None:
+                        k.suffix(h)
+                    ts[i] = time.perf_counter() - t0
+                us = 1e6 * ts[200:]
+                name = backend + ("+prepare" if split else "")
+                rows.append({"arch": arch, "backend": name, "median_us": np.median(us),
+                             "p99_us": np.percentile(us, 99), "max_us": us.max(),
+                             "prepare_median_us": np.median(1e6 * tp[200:]) if split else np.nan,
+                             "steps": us.size})
+                r = rows[-1]
+                print(f"  {name:16s} median {r['median_us']:8.1f} µs   p99 {r['p99_us']:8.1f} µs   "
+                      f"max {r['max_us']:9.1f} µs   ({r['steps']} steps)"
+                      + (f"   idle-time work median {r['prepare_median_us']:.1f} µs" if split else ""))
     return pd.DataFrame(rows)
 
 

@@ -328,6 +328,29 @@ def test_study_size_tcn_replay_equals_offline_with_the_process_worker(frame, ent
     assert on.cycles_["in_force_from"].tolist() == off.cycles_["in_force_from"].tolist()
 
 
+@pytest.mark.parametrize("idle", ["warm", "prepare", "sleep"])
+def test_paced_idle_policies_change_no_prediction(idle, frame, entry, tiny_params):
+    """A paced replay (100 Hz, 5 s) with each idle policy predicts exactly what the unpaced one does;
+    the warm policy runs warm passes before the ticks, sleep none; the figures are reported."""
+    model = _model("transformer", STUDY_MODELS["transformer"], frame)
+    run = ParticipantRun(participant="S01", arch="transformer", model=model, alignment=entry,
+                         pitch_source="logged", time_constant_s=1.0, stage2={}, l_ref=0.1, seed=0)
+    ref = RealtimeReplay(worker=None, pacing=False, duration_s=5.0, warmup_s=0, idle="sleep").run(run, frame)
+    rep = RealtimeReplay(worker=None, pacing=True, duration_s=5.0, warmup_s=0, idle=idle,
+                         idle_lead_s=0.003).run(run, frame)
+    assert np.abs(rep.predictions_ - ref.predictions_).max() == 0.0
+    warm = rep.warm_passes_
+    assert (warm.sum() > 0) == (idle == "warm")
+    st = rep.stats_
+    assert st["idle"]["policy"] == idle and st["steps"] == 500 and ref.predictions_.shape[0] > 0
+    assert 0.0 < st["busy_pct"]["mean"] < 100.0
+    assert st["sample_to_estimate_ms"]["p99"] >= st["inference_ms"]["p99"] - 1e-9
+    if idle == "sleep":
+        assert np.all(rep.idle_ms_ == 0.0)
+    with pytest.raises(Exception, match="idle"):
+        RealtimeReplay(idle="nap")
+
+
 def test_duration_limits_the_replay_to_whole_cycles(frame, entry, tiny_params):
     model = _model("tcn", tiny_params["models"]["tcn"], frame)
     run = ParticipantRun(participant="S01", arch="tcn", model=model, alignment=entry, pitch_source="logged",

@@ -403,7 +403,7 @@ timing:
   duration_s: 30.0             # post-calibration seconds replayed per participant (3000 paced samples); null: the whole replay (as the paper)
   warmup_s: 2.0                # samples stepped and discarded before the measured replay
   pacing: true                 # real 100 Hz pacing (false: as fast as possible)
-  backends: [numpy]            # numpy (fastest, measured) | torch (eager) | torchscript (frozen prefix) | window; each ~1 min per participant
+  backends: [numpy, onnx]      # numpy | onnx (Transformer only: its step as one ONNX Runtime call) | torch (eager) | torchscript (frozen prefix) | window; each ~35 s per participant
   worker: process              # process | thread | none: where Stage 2 updates run
   idle: warm                   # between samples: warm (idle-time work, then warm passes until the tick) | prepare (idle-time work only) | sleep
   idle_lead_s: 0.002           # the idle-time work starts this long before each 10 ms tick

@@ -1,7 +1,7 @@
 """Benchmark of the real-time runtime (prints figures, asserts nothing).
 
     python benchmarks/bench_runtime.py [--params params.yaml] [--archs lstm tcn transformer]
-        [--latency-steps 3000] [--backends window torch torchscript numpy]
+        [--latency-steps 3000] [--backends window torch torchscript numpy onnx]
         [--replay-s 10] [--participants 2] [--worker process] [--replay-backends numpy]
         [--policy every_cycle] [--no-pacing] [--load] [--rt-priority 10] [--skip-latency] [--skip-replay]
         [--idle warm prepare sleep] [--idle-lead-s 0.002]
@@ -69,7 +69,7 @@ def _source(params: dict, arch: str):
 
 
 def bench_latency(params: dict, archs: list[str], backends: list[str], steps: int) -> pd.DataFrame:
-    from gaittools.runtime._kernels import build_kernel
+    from gaittools.runtime._kernels import build_kernel, offered
 
     rows = []
     for arch in archs:
@@ -77,7 +77,10 @@ def bench_latency(params: dict, archs: list[str], backends: list[str], steps: in
         print(f"\n{arch}: {src}")
         n = min(steps + 200, x.shape[0])
         for backend in backends:
-            for split in ((False, True) if backend == "numpy" else (False,)):
+            if not offered(arch, backend):
+                print(f"  {backend:16s} not offered for {arch}")
+                continue
+            for split in ((False, True) if backend in ("numpy", "onnx") else (False,)):
                 k = build_kernel(model, backend=backend)
                 ts = np.empty(n)
                 tp = np.zeros(n)
@@ -144,7 +147,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--params", default="params.yaml")
     ap.add_argument("--archs", nargs="+", default=None)
-    ap.add_argument("--backends", nargs="+", default=["window", "torch", "torchscript", "numpy"])
+    ap.add_argument("--backends", nargs="+", default=["window", "torch", "torchscript", "numpy", "onnx"])
     ap.add_argument("--latency-steps", type=int, default=3000)
     ap.add_argument("--replay-s", type=float, default=10.0)
     ap.add_argument("--participants", type=int, default=2)

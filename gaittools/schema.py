@@ -372,7 +372,7 @@ class Timing(_Section):
     duration_s: PosFloat | None = 60.0
     warmup_s: NonNegFloat = 2.0
     pacing: bool = True
-    backends: Annotated[list[Literal["numpy", "torch", "torchscript", "window"]], Field(min_length=1)] = ["numpy"]
+    backends: Annotated[list[Literal["numpy", "onnx", "torch", "torchscript", "window"]], Field(min_length=1)] = ["numpy"]
     worker: Literal["process", "thread", "none"] | None = "process"
     idle: Literal["warm", "prepare", "sleep"] = "warm"
     idle_lead_s: Annotated[float, Field(ge=0.0, lt=0.01)] = 0.002

@@ -128,6 +128,49 @@ def test_torch_kernels_equal_the_windowed_model(arch, backend, frame, entry):
     assert np.abs(h2 - h).max() < TOL
 
 
+@pytest.mark.parametrize("layers", [1, 2])
+def test_onnx_transformer_kernel_equals_the_windowed_model_and_swaps_adapters(layers, frame, entry):
+    """The ONNX Runtime critical path over a whole trial (one- and two-layer Transformers), with
+    LoRA adapters folded in, a swap-in mid-trial and a reset; equal to the numpy kernel too."""
+    pytest.importorskip("onnxruntime", reason="the onnx extra (pip install 'gaittools[onnx]')")
+    prepared = rotate_channels(frame, entry)
+    model = _model("transformer", {**STUDY_MODELS["transformer"], "n_layers": layers}, prepared)
+    inject_lora(model, r=4, alpha=8, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        for p in lora_parameters(model):
+            p.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(p.numel()))
+    x, wins = _trial_windows(prepared, "NA_T2")
+    with torch.no_grad():
+        h_ref, y_ref = model.frozen_prefix(wins).numpy(), model(wins).numpy()
+    kernel = build_kernel(model, backend="onnx")
+    assert kernel.backend == "onnx"
+    h, y = _kernel_outputs(kernel, x)
+    assert np.abs(y_ref).max() > 0.1
+    assert np.abs(h - h_ref).max() < TOL and np.abs(y - y_ref).max() < TOL
+    # a swap-in between samples: the next outputs are the other adapters' (equal to numpy's)
+    other = {k: v + np.float32(0.05) * np.random.default_rng(2).normal(size=v.shape).astype(np.float32)
+             for k, v in fold_adapters(model).items()}
+    ref = build_kernel(model, backend="numpy")
+    kernel.reset()
+    h0, y0 = _kernel_outputs(kernel, x[:200])
+    assert np.abs(y0 - y[:81]).max() < TOL  # reset: a new trial gives the same outputs again
+    _kernel_outputs(ref, x[:200])
+    kernel.set_suffix_weights(other)
+    ref.set_suffix_weights(other)
+    h1, y1 = _kernel_outputs(kernel, x[200:400])
+    h1r, y1r = _kernel_outputs(ref, x[200:400])
+    assert np.abs(y1 - y[281:481]).max() > 1e-3  # the swap changed them
+    assert np.abs(h1 - h1r).max() < TOL and np.abs(y1 - y1r).max() < TOL
+    assert np.abs(kernel.suffix(h1r[5].copy()) - y1r[5]).max() < TOL  # any prefix: the numpy suffix
+    assert sorted(kernel.suffix_weights()) == sorted(other)
+
+
+def test_onnx_backend_is_offered_for_the_transformer_only(frame):
+    pytest.importorskip("onnxruntime", reason="the onnx extra (pip install 'gaittools[onnx]')")
+    with pytest.raises(KernelError, match="onnx.*transformer"):
+        build_kernel(_model("tcn", STUDY_MODELS["tcn"], frame), backend="onnx")
+
+
 def test_tcn_kernel_equals_the_sequence_form(frame, entry):
     prepared = rotate_channels(frame, entry)
     model = _model("tcn", STUDY_MODELS["tcn"], prepared)
@@ -167,16 +210,18 @@ def test_kernel_rejects_bad_weights_and_backends(frame):
         build_kernel(model, backend="tensorrt")
 
 
-@pytest.mark.parametrize("arch", ARCHS)
-def test_idle_time_work_changes_no_output(arch, frame, entry):
+@pytest.mark.parametrize("arch,backend", [(a, "numpy") for a in ARCHS] + [("transformer", "onnx")])
+def test_idle_time_work_changes_no_output(arch, backend, frame, entry):
     """prepare() and warm() between pushes (at random, with foreign samples for warm, before and
     after the first full window, across a reset) leave every output equal to a plain push stream."""
     prepared = rotate_channels(frame, entry)
     model = _model(arch, STUDY_MODELS[arch], prepared)
     x, _ = _trial_windows(prepared, "NA_T2")
-    plain = build_kernel(model, backend="numpy")
+    if backend == "onnx":
+        pytest.importorskip("onnxruntime", reason="the onnx extra (pip install 'gaittools[onnx]')")
+    plain = build_kernel(model, backend=backend)
     h_ref, y_ref = _kernel_outputs(plain, x)
-    k = build_kernel(model, backend="numpy")
+    k = build_kernel(model, backend=backend)
     rng = np.random.default_rng(4)
     for _ in range(2):  # the second pass after reset(): a new trial
         hs, ys = [], []
@@ -318,6 +363,16 @@ def test_streaming_replay_equals_the_offline_replay(arch, policy, worker, frame,
     assert np.allclose(on.cycles_["l_t"], off.cycles_["l_t"], rtol=1e-4, atol=1e-7)
     assert on.stats_["updates"]["late"] == 0 and on.stats_["updates"]["skipped"] == 0
     assert on.stats_["worker_error"] is None
+
+
+def test_onnx_transformer_replay_equals_the_offline_replay(frame, entry, tiny_params):
+    pytest.importorskip("onnxruntime", reason="the onnx extra (pip install 'gaittools[onnx]')")
+    off, on = _offline_and_streaming("transformer", frame, entry, policy="every_cycle", worker="thread",
+                                     config=STUDY_MODELS["transformer"], backend="onnx", lr=1e-3)
+    assert off.update_count_ >= 5
+    assert np.abs(on.predictions_ - off.predictions_).max() < TOL
+    assert np.abs(off.predictions_ - off.stage1_predictions_).max() > 1e-4
+    assert on.cycles_["in_force_from"].tolist() == off.cycles_["in_force_from"].tolist()
 
 
 def test_study_size_tcn_replay_equals_offline_with_the_process_worker(frame, entry):

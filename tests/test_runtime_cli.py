@@ -109,10 +109,11 @@ def test_replay_cli_errors_are_named(study):
 def test_timing_study_document_and_table(study, tiny_params):
     import pandas as pd
 
-    settings = timing_settings(tiny_params["timing"], backends=["numpy", "torch"])
+    settings = timing_settings(tiny_params["timing"], backends=["numpy", "onnx", "torch"])
     doc = time_architecture("tcn", runs_dir=study["root"] / "runs", exo=pd.read_parquet(study["root"] / "exo.parquet"),
                             alignment=study["root"] / "alignment.json", settings=settings, progress=False, log=None)
     assert doc["machine_dependent"] is True and sorted(doc["backends"]) == ["numpy", "torch"]
+    assert doc["not_offered"] == ["onnx"]  # the onnx backend is the Transformer's only, said so
     s = doc["backends"]["numpy"]["summary"]
     assert s["participants"] == 1 and s["steps"] == 300 and s["misses"] >= 0
     assert doc["stage2_config"]["S01"]["policy"] == "every_cycle"  # read from run.json, not params

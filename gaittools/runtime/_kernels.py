@@ -51,9 +51,11 @@ without a copy: the LSTM lanes' (120, 4H) gate block, erf), ``torch`` (the same 
 eager torch ops), ``torchscript`` (the torch prefix step compiled with ``torch.jit.script`` and frozen
 with ``torch.jit.freeze``, the CPU analogue of the paper's split: fixed layers exported, the adapted
 suffix in eager PyTorch) and ``window`` (the model's own whole-window ``frozen_prefix`` per call, the
-reference; the torch backends have no idle-time work or warm pass). Measured per call
-(benchmarks/bench_runtime.py), numpy is the fastest for every architecture, torchscript is faster
-than eager torch.
+reference; the torch backends have no idle-time work or warm pass), and ``onnx`` for the Transformer
+(:mod:`gaittools.runtime._onnx`: the numpy kernel with its step's critical path as one ONNX Runtime
+call). Measured per call (benchmarks/bench_runtime.py): onnx is the fastest for the Transformer
+(51 against 112 µs with the idle-time work done apart), numpy for the TCN and the LSTM; torchscript
+is faster than eager torch.
 """
 
 from __future__ import annotations
@@ -67,8 +69,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-BACKENDS: tuple[str, ...] = ("numpy", "torch", "torchscript")
+BACKENDS: tuple[str, ...] = ("numpy", "onnx", "torch", "torchscript")
 """Kernel backends (see the module docstring)."""
+
+ONNX_ARCHS: tuple[str, ...] = ("transformer",)
+"""Architectures the ``onnx`` backend is offered for (:mod:`gaittools.runtime._onnx`)."""
+
+
+def offered(arch: str, backend: str) -> bool:
+    """Whether ``backend`` (:data:`BACKENDS` or ``"window"``) has a kernel for ``arch``."""
+    return backend != "onnx" or arch in ONNX_ARCHS
 
 
 class KernelError(ValueError):
@@ -957,6 +967,10 @@ def build_kernel(model: nn.Module, *, backend: str = "numpy") -> Kernel:
         raise KernelError(f"build_kernel: unknown architecture {arch!r}; valid: {sorted(NUMPY_KERNELS)}")
     if backend == "numpy":
         kernel: Kernel = NUMPY_KERNELS[arch](model)
+    elif backend == "onnx":
+        from gaittools.runtime._onnx import build_onnx_kernel
+
+        kernel = build_onnx_kernel(model)
     elif backend in ("torch", "torchscript", "window"):
         kernel = TorchKernel(model, backend=backend)
     else:

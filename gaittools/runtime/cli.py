@@ -39,7 +39,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
                      help="alignment.json (default: params align.output, else the run folder's own)")
     src.add_argument("--params", default="params.yaml", help="params file for the defaults (timing section)")
     how = p.add_argument_group("how")
-    how.add_argument("--backend", default=None, help="numpy | torch | torchscript | window (default: the "
+    how.add_argument("--backend", default=None, help="numpy | onnx | torch | torchscript | window (default: the "
                                                      "first of timing.backends)")
     how.add_argument("--worker", default=None, choices=["process", "thread", "none"])
     how.add_argument("--no-pacing", action="store_true", help="as fast as possible (no 100 Hz pacing)")

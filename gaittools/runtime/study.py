@@ -18,7 +18,7 @@ from typing import Any
 import pandas as pd
 
 from gaittools.conventions import SAMPLE_PERIOD_S
-from gaittools.runtime._kernels import BACKENDS
+from gaittools.runtime._kernels import BACKENDS, offered
 from gaittools.runtime.load import BusyLoad
 from gaittools.runtime.replay import (
     IDLE_POLICIES,
@@ -115,11 +115,16 @@ def time_architecture(arch: str, *, runs_dir: str | Path, exo: pd.DataFrame, ali
                      "participants": len(pids)},
         "stage2_config": {pid: r.stage2 for pid, r in runs.items()},
         "backends": {},
+        "not_offered": [b for b in settings["backends"] if not offered(arch, b)],
     }
     load_ctx = BusyLoad(cores=settings["load"]) if settings["load"] else contextlib.nullcontext()
     t_all = time.perf_counter()
     with load_ctx:
         for backend in settings["backends"]:
+            if not offered(arch, backend):
+                if log is not None:
+                    log(f"{arch} {backend}: not offered for this architecture (its numpy kernel is the fast one)")
+                continue
             per: dict[str, Any] = {}
             for pid in tqdm(pids, desc=f"timing {arch} {backend}", disable=not progress):
                 rep = RealtimeReplay(backend=backend, worker=settings["worker"], pacing=settings["pacing"],

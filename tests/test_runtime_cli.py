@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -117,8 +118,11 @@ def test_timing_study_document_and_table(study, tiny_params):
     s = doc["backends"]["numpy"]["summary"]
     assert s["participants"] == 1 and s["steps"] == 300 and s["misses"] >= 0
     assert doc["stage2_config"]["S01"]["policy"] == "every_cycle"  # read from run.json, not params
+    assert sum(s["miss_causes"].values()) == s["misses"]
+    assert doc["backends"]["numpy"]["participants"]["S01"]["stalls"]["probed"] is (sys.platform == "linux")
     json.dumps(doc, allow_nan=False)
     table = timing_table({"tcn": doc})
+    assert "Misses: host / guest / other" in table
     assert "| TCN | numpy | thread |" in table and "| TCN | torch |" in table
 
 
@@ -144,6 +148,24 @@ def test_timing_stage_writes_git_ignored_files(study, tmp_path, monkeypatch, tin
     assert "| TCN | numpy |" in (tmp_path / "metrics/timing/table.md").read_text()
     ignored = (ROOT / ".gitignore").read_text().splitlines()
     assert "/metrics/timing/" in ignored
+
+
+def test_misses_are_attributed_to_host_steal_guest_preemption_or_neither():
+    from gaittools.runtime.timing import StallProbe, miss_causes
+
+    s2e = np.array([12.0, 1.0, 12.0, 1.0, 11.0, 15.0, 10.0])  # misses at 0, 2, 4, 5 (10.0 is on time)
+    steal = np.array([0, 0, 0, 0, 1, 1, 1])                   # the core's steal counter, clock ticks
+    rq = np.array([0, 0, 0, 0, 0, 2_000_000, 2_000_000])       # the thread's run-queue wait, ns
+    assert miss_causes(s2e, steal, rq) == {"host_steal": 1, "guest_preemption": 1, "unattributed": 2}
+    assert miss_causes(s2e, steal, rq, available=False)["unattributed"] == 4
+    probe = StallProbe(0)
+    if sys.platform == "linux":
+        a = probe.read()
+        sum(range(200_000))
+        b = probe.read()
+        assert probe.available and b[0] >= a[0] >= 0 and b[1] >= a[1] >= 0
+    probe.close()
+    assert probe.read() == (0, 0)
 
 
 def test_timing_settings_are_checked(tiny_params):

@@ -357,6 +357,8 @@ class RealtimeReplay:
         self.worker_ = wk
         try:
             with _Affinity(infer_core, self.rt_priority), _NoCyclicGC():
+                mine = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+                self._core = next(iter(mine)) if len(mine) == 1 else None  # the core the probe reads
                 self._warm_up(est, sched)
                 self._loop(est, sched, wk, worker_hook)
         finally:
@@ -403,6 +405,11 @@ class RealtimeReplay:
         busy_ms = np.zeros(n)  # the inference core awake in each period (from wake-up to the tick, + the step)
         warm_mean = warm_est = 0.0  # a warm pass's mean and expected duration (with a margin)
         rec = self.recorder
+        from gaittools.runtime.timing import StallProbe
+
+        probe = StallProbe(self._core)  # why a step started late: host steal or guest preemption
+        steal = np.zeros(n, dtype=np.int64)
+        rq_ns = np.zeros(n, dtype=np.int64)
 
         def drain() -> None:
             nonlocal died_at
@@ -501,6 +508,7 @@ class RealtimeReplay:
                 if i in start_of:
                     rec.on_cycle_start(start_of[i], est.in_force_, sched, i)
             busy_ms[i] += 1e3 * (time.perf_counter() - t_step)  # the step and the hand-over work after it
+            steal[i], rq_ns[i] = probe.read()
             if hook is not None:
                 hook(self, wk, i)
             t_next += period
@@ -518,6 +526,11 @@ class RealtimeReplay:
             drain()
         if rec is not None:
             rec.flush()
+        self.probe_available_ = probe.available
+        self.steal_tick_ms_ = probe.tick_ms
+        probe.close()
+        self.steal_ticks_ = steal
+        self.runqueue_ns_ = rq_ns
         self.latency_ms_ = lat
         self.tick_late_ms_ = tick_late_ms
         self.idle_ms_ = idle_ms

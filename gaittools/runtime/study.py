@@ -138,7 +138,9 @@ def time_architecture(arch: str, *, runs_dir: str | Path, exo: pd.DataFrame, ali
             if log is not None:
                 a = s["adaptation_ms"]
                 log(f"{arch} {backend}: inference mean {s['inference_mean_ms']['mean']:.3f} ms, p99 "
-                    f"{s['inference_p99_ms']['mean']:.3f} ms, misses {s['misses']}/{s['steps']}; adaptation "
+                    f"{s['inference_p99_ms']['mean']:.3f} ms, misses {s['misses']}/{s['steps']} (host steal "
+                    f"{s['miss_causes']['host_steal']}, guest {s['miss_causes']['guest_preemption']}, other "
+                    f"{s['miss_causes']['unattributed']}); adaptation "
                     f"{'–' if a['mean'] is None else format(a['mean'], '.1f')} ms mean over {a['n']} updates, "
                     f"max {'–' if a['max'] is None else format(a['max'], '.1f')} ms; late {s['updates']['late']}, "
                     f"skipped {s['updates']['skipped']}, backlog {s['backlog_max']}")

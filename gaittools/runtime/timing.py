@@ -65,6 +65,10 @@ def participant_stats(replay: Any) -> dict[str, Any]:
     busy = np.asarray(getattr(replay, "busy_ms_", np.zeros(0)), dtype=np.float64)
     warm = np.asarray(getattr(replay, "warm_passes_", np.zeros(0)), dtype=np.float64)
     period_ms = 1e3 * SAMPLE_PERIOD_S
+    steal = np.asarray(getattr(replay, "steal_ticks_", np.zeros(lat.size)), dtype=np.int64)
+    rq = np.asarray(getattr(replay, "runqueue_ns_", np.zeros(lat.size)), dtype=np.int64)
+    probed = bool(getattr(replay, "probe_available_", False)) and steal.size == lat.size
+    tick_ms = float(getattr(replay, "steal_tick_ms_", 10.0))
     return {
         "steps": int(lat.size),
         "inference_ms": {"mean": _f(lat.mean()) if lat.size else None, "p50": _pct(lat, 50), "p99": _pct(lat, 99),
@@ -72,6 +76,10 @@ def participant_stats(replay: Any) -> dict[str, Any]:
         "sample_to_estimate_ms": {"mean": _f(s2e.mean()) if s2e.size else None, "p99": _pct(s2e, 99),
                                   "max": _f(s2e.max()) if s2e.size else None},
         "misses": int((s2e > DEADLINE_MS).sum()),
+        "miss_causes": miss_causes(s2e, steal, rq, available=probed),
+        "stalls": {"probed": probed,
+                   "host_steal_ms": _f(tick_ms * (steal[-1] - steal[0])) if probed and steal.size else None,
+                   "runqueue_wait_ms": _f(1e-6 * (rq[-1] - rq[0])) if probed and rq.size else None},
         "tick_late_ms_p99": _pct(np.asarray(replay.tick_late_ms_), 99),
         "idle": {"policy": getattr(replay, "idle", None), "lead_ms": 1e3 * float(getattr(replay, "idle_lead_s", 0.0)),
                  "work_ms_mean": _f(idle.mean()) if idle.size else None, "work_ms_p99": _pct(idle, 99),
@@ -93,6 +101,68 @@ def participant_stats(replay: Any) -> dict[str, Any]:
         "samples": {"held": int(est.n_held_), "pitch_fallback": int(est.n_pitch_fallback_),
                     "invalid": int(est.n_invalid_)},
     }
+
+
+class StallProbe:
+    """Per-tick counters that say why a step started late (Linux; elsewhere :attr:`available` is
+    False and :meth:`read` returns zeros).
+
+    - **host steal**: the inference core's steal time in ``/proc/stat`` (time the hypervisor ran
+      something else on this virtual CPU; the guest cannot prevent it), in clock ticks
+      (``SC_CLK_TCK``, usually 10 ms) — coarse, cumulative;
+    - **guest preemption**: the calling thread's run-queue wait in ``/proc/thread-self/schedstat``
+      (ns: time it was runnable but another task of this system had the core; a SCHED_FIFO priority,
+      ``timing.rt_priority``, removes it).
+
+    Open it on the inference thread; :meth:`read` is two ``pread`` calls (a few µs), done after
+    each step's hand-over work, off the step's latency."""
+
+    def __init__(self, core: int | None) -> None:
+        self.core = core
+        self.tick_ms = 1e3 / os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 10.0
+        self._key = (b"cpu " if core is None else b"cpu%d " % int(core))
+        try:
+            self._stat = os.open("/proc/stat", os.O_RDONLY)
+            self._sched = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+            self.available = True
+            self.read()
+        except (OSError, ValueError, IndexError):
+            self.available = False
+
+    def read(self) -> tuple[int, int]:
+        """(steal ticks of the core, run-queue wait ns of this thread) so far."""
+        if not self.available:
+            return 0, 0
+        st = os.pread(self._stat, 65536, 0)
+        i = st.find(self._key)
+        steal = int(st[i:st.find(b"\n", i)].split()[8])
+        rq = int(os.pread(self._sched, 256, 0).split()[1])
+        return steal, rq
+
+    def close(self) -> None:
+        if self.available:
+            os.close(self._stat)
+            os.close(self._sched)
+            self.available = False
+
+
+def miss_causes(s2e_ms: np.ndarray, steal: np.ndarray, rq_ns: np.ndarray, *, available: bool = True,
+                guest_ms: float = 1.0) -> dict[str, int]:
+    """Attribute each deadline miss (``s2e_ms > DEADLINE_MS``) from the :class:`StallProbe` counters
+    read after every step: step ``i``'s interval is from the reading after step ``i - 1`` to the one
+    after step ``i``. ``guest``: the thread waited ≥ ``guest_ms`` on the run queue in it; ``host``:
+    else the core's steal counter advanced; ``unattributed``: neither (or no probe)."""
+    out = {"host_steal": 0, "guest_preemption": 0, "unattributed": 0}
+    for i in np.flatnonzero(np.asarray(s2e_ms) > DEADLINE_MS):
+        if not available or i == 0:
+            out["unattributed"] += 1
+        elif (rq_ns[i] - rq_ns[i - 1]) >= guest_ms * 1e6:
+            out["guest_preemption"] += 1
+        elif steal[i] > steal[i - 1]:
+            out["host_steal"] += 1
+        else:
+            out["unattributed"] += 1
+    return out
 
 
 def _mean_sd(values: Sequence[float]) -> dict[str, float | None]:
@@ -120,6 +190,10 @@ def summarize(per_participant: Mapping[str, Mapping[str, Any]]) -> dict[str, Any
         "busy_pct": _mean_sd([p.get("busy_pct", {}).get("mean") for p in ps]),
         "steps": int(steps),
         "misses": int(misses),
+        "miss_causes": {k: int(sum(p.get("miss_causes", {}).get(k, 0) for p in ps))
+                        for k in ("host_steal", "guest_preemption", "unattributed")},
+        "host_steal_ms": _f(sum(p.get("stalls", {}).get("host_steal_ms") or 0.0 for p in ps)),
+        "runqueue_wait_ms": _f(sum(p.get("stalls", {}).get("runqueue_wait_ms") or 0.0 for p in ps)),
         "miss_pct": _f(100.0 * misses / steps) if steps else None,
         "adaptation_ms": {"n": int(adapt.size), "mean": _f(adapt.mean()) if adapt.size else None,
                           "sd": _f(adapt.std(ddof=1)) if adapt.size > 1 else None,
@@ -156,6 +230,13 @@ def _v(x: Any, fmt: str = ".1f") -> str:
 ARCH_NAMES = {"lstm": "LSTM", "tcn": "TCN", "transformer": "Transformer"}
 
 
+def _causes(s: Mapping[str, Any]) -> str:
+    c = s.get("miss_causes")
+    if not c:
+        return "–"
+    return f"{c['host_steal']} / {c['guest_preemption']} / {c['unattributed']} of {s['misses']}"
+
+
 def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
     """Markdown timing table from ``{arch: metrics/timing/<arch>.json document}``."""
     lines = [
@@ -167,12 +248,15 @@ def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
         "step's lateness behind its 10 ms tick plus its latency); the miss rate is pooled (sample-to-estimate",
         f"> {DEADLINE_MS:g} ms). Idle work: the estimator's idle-time work before each step (the deferred",
         "part of the kernel and the warm passes, `timing.idle`), per step; Core busy: the inference core's",
-        "awake share of each 10 ms period. Adaptation times are pooled across triggered updates.",
+        "awake share of each 10 ms period. Misses by cause: the host took the core (its steal counter",
+        "advanced), another task of this system had it (run-queue wait ≥ 1 ms), or neither (`StallProbe`).",
+        "Adaptation times are pooled across triggered updates.",
         "",
         "| Model | Backend | Worker | Mean (ms) | p99 (ms) | Sample→estimate p99 (ms) | Miss (%) | "
+        "Misses: host / guest / other | "
         "Idle work (ms) | Core busy (%) | Adapt. mean (ms) | Adapt. p99 | Adapt. max | Updates | "
         "Skipped (rej./sup.) | Late | Backlog |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     notes = []
     for arch, doc in docs.items():
@@ -184,7 +268,7 @@ def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
                 f"| {ARCH_NAMES.get(arch, arch)} | {backend} | {doc.get('settings', {}).get('worker', '?')} | "
                 f"{_pm(s['inference_mean_ms'], '.3f')} | {_pm(s['inference_p99_ms'], '.3f')} | "
                 f"{_pm(s.get('sample_to_estimate_p99_ms', {}), '.3f')} | "
-                f"{_v(s['miss_pct'], '.2f')} | {_pm(s.get('idle_work_ms', {}), '.3f')} | "
+                f"{_v(s['miss_pct'], '.2f')} | {_causes(s)} | {_pm(s.get('idle_work_ms', {}), '.3f')} | "
                 f"{_pm(s.get('busy_pct', {}), '.1f')} | {_pm(a, '.1f')} | {_v(a['p99'])} | {_v(a['max'])} | "
                 f"{up['triggered']} | {up['skipped']} ({up['rejected']}/{up['superseded']}) | {up['late']} | "
                 f"{s['backlog_max']} |")

@@ -85,16 +85,22 @@ def tiny_interim(tiny_raw, tiny_params):
     }
 
 
-@pytest.fixture(scope="session")
-def tcn_checkpoint(tmp_path_factory, tiny_params) -> Path:
-    """An untrained tiny TCN checkpoint (seeded): a valid `--checkpoint` for the command-line tests."""
+def untrained_checkpoint(directory: Path, arch: str, params: dict) -> Path:
+    """An untrained tiny ``arch`` checkpoint (seeded 0) in ``directory``, saved as pre-training saves
+    one: a valid ``--checkpoint`` for the command-line tests."""
     import torch
 
     from gaittools.models import build_model
     from gaittools.models.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
-    model = build_model("tcn", **tiny_params["models"]["tcn"])
-    path = tmp_path_factory.mktemp("ckpt") / "tcn.pt"
-    save_checkpoint(path, model, arch="tcn", config=model.config, meta={"stage": "pretrain"})
+    model = build_model(arch, **params["models"][arch])
+    path = Path(directory) / f"{arch}.pt"
+    save_checkpoint(path, model, arch=arch, config=model.config, meta={"stage": "pretrain"})
     return path
+
+
+@pytest.fixture(scope="session")
+def tcn_checkpoint(tmp_path_factory, tiny_params) -> Path:
+    """An untrained tiny TCN checkpoint (seeded): a valid `--checkpoint` for the command-line tests."""
+    return untrained_checkpoint(tmp_path_factory.mktemp("ckpt"), "tcn", tiny_params)

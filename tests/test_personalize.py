@@ -13,12 +13,13 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from conftest import untrained_checkpoint
+from test_stage1 import participant_frame, tiny_model
 
 from gaittools.cli import main as cli_main
 from gaittools.conventions import ACC_CHANNELS, GYR_CHANNELS, STATIC_TRIAL
 from gaittools.io import DataFormatError
-from gaittools.models import build_model
-from gaittools.models.checkpoint import load_checkpoint, save_checkpoint
+from gaittools.models.checkpoint import load_checkpoint
 from gaittools.personalize import (
     ADAPTERS_FILE,
     PersonalizeError,
@@ -28,8 +29,13 @@ from gaittools.personalize import (
     main,
     prepare_participant,
 )
-from gaittools.stage2 import STAGES, assert_same_samples, evaluation_dataset, load_adapters, predict_dataset
-from test_stage1 import participant_frame, tiny_model
+from gaittools.stage2 import (
+    STAGES,
+    assert_same_samples,
+    evaluation_dataset,
+    load_adapters,
+    predict_dataset,
+)
 
 
 def _rot(deg_x: float, deg_y: float, deg_z: float) -> np.ndarray:
@@ -189,11 +195,7 @@ def test_personalizer_rejects_bad_input(tiny_params, canonical, pretrained):
 # --- raw logs and the command line ---------------------------------------------------------------
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory, tiny_params) -> Path:
-    torch.manual_seed(0)
-    model = build_model("lstm", **tiny_params["models"]["lstm"])
-    path = tmp_path_factory.mktemp("ckpt") / "lstm.pt"
-    save_checkpoint(path, model, arch="lstm", config=model.config, meta={"stage": "pretrain"})
-    return path
+    return untrained_checkpoint(tmp_path_factory.mktemp("ckpt"), "lstm", tiny_params)
 
 
 @pytest.fixture(scope="module")

@@ -152,7 +152,7 @@ def test_onnx_transformer_kernel_equals_the_windowed_model_and_swaps_adapters(la
              for k, v in fold_adapters(model).items()}
     ref = build_kernel(model, backend="numpy")
     kernel.reset()
-    h0, y0 = _kernel_outputs(kernel, x[:200])
+    _, y0 = _kernel_outputs(kernel, x[:200])
     assert np.abs(y0 - y[:81]).max() < TOL  # reset: a new trial gives the same outputs again
     _kernel_outputs(ref, x[:200])
     kernel.set_suffix_weights(other)

@@ -409,5 +409,6 @@ timing:
   idle_lead_s: 0.002           # the idle-time work starts this long before each 10 ms tick
   affinity: [0, 1]             # [inference core, worker core]; null: no pinning
   rt_priority: null            # SCHED_FIFO priority (1-99) of the inference thread during a replay; null: normal policy
+  lock_memory: true            # mlockall during a replay: no evicted page read back from disk inside a step
   load: false                  # true: busy loop on the worker core (or a list of cores)
   output: metrics/timing       # <arch>.json and table.md: machine-dependent, git-ignored, no DVC out

@@ -378,6 +378,7 @@ class Timing(_Section):
     idle_lead_s: Annotated[float, Field(ge=0.0, lt=0.01)] = 0.002
     affinity: Annotated[list[NonNegInt], Field(min_length=2, max_length=2)] | None = [0, 1]
     rt_priority: Annotated[int, Field(ge=1, le=99)] | None = None
+    lock_memory: bool = True
     load: bool | list[NonNegInt] = False
     output: str = "metrics/timing"
 

@@ -405,5 +405,6 @@ timing:
   idle_lead_s: 0.002
   affinity: null
   rt_priority: null
+  lock_memory: true
   load: false
   output: metrics/timing

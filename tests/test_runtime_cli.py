@@ -119,10 +119,12 @@ def test_timing_study_document_and_table(study, tiny_params):
     assert s["participants"] == 1 and s["steps"] == 300 and s["misses"] >= 0
     assert doc["stage2_config"]["S01"]["policy"] == "every_cycle"  # read from run.json, not params
     assert sum(s["miss_causes"].values()) == s["misses"]
-    assert doc["backends"]["numpy"]["participants"]["S01"]["stalls"]["probed"] is (sys.platform == "linux")
+    p1 = doc["backends"]["numpy"]["participants"]["S01"]
+    assert p1["stalls"]["probed"] is (sys.platform == "linux")
+    assert isinstance(p1["memory_locked"], bool) and (p1["memory_locked"] or p1["memory_lock_note"])
     json.dumps(doc, allow_nan=False)
     table = timing_table({"tcn": doc})
-    assert "Misses: host / guest / other" in table
+    assert "Misses: fault / run queue / steal / other" in table
     assert "| TCN | numpy | thread |" in table and "| TCN | torch |" in table
 
 
@@ -150,22 +152,50 @@ def test_timing_stage_writes_git_ignored_files(study, tmp_path, monkeypatch, tin
     assert "/metrics/timing/" in ignored
 
 
-def test_misses_are_attributed_to_host_steal_guest_preemption_or_neither():
-    from gaittools.runtime.timing import StallProbe, miss_causes
+def test_misses_are_attributed_to_faults_the_run_queue_steal_or_catch_up():
+    from gaittools.runtime.timing import StallProbe, miss_causes, miss_details
 
-    s2e = np.array([12.0, 1.0, 12.0, 1.0, 11.0, 15.0, 10.0])  # misses at 0, 2, 4, 5 (10.0 is on time)
-    steal = np.array([0, 0, 0, 0, 1, 1, 1])                   # the core's steal counter, clock ticks
-    rq = np.array([0, 0, 0, 0, 0, 2_000_000, 2_000_000])       # the thread's run-queue wait, ns
-    assert miss_causes(s2e, steal, rq) == {"host_steal": 1, "guest_preemption": 1, "unattributed": 2}
-    assert miss_causes(s2e, steal, rq, available=False)["unattributed"] == 4
+    s2e = np.array([12.0, 1.0, 12.0, 1.0, 11.0, 15.0, 1.0, 30.0, 20.0, 11.0, 1.0, 10.0])
+    steal = np.array([0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1])  # the core's steal counter, clock ticks
+    rq = np.zeros(12, dtype=np.int64)                       # the thread's run-queue wait, ns
+    rq[5:] = 2_000_000
+    flt = np.zeros(12, dtype=np.int64)                      # its major faults
+    flt[7:] = 1
+    # 0: no reading before it; 2: nothing seen; 4: steal; 5: run queue; 7: a fault, 8 and 9 its
+    # catch-up (back to back after it, nothing new seen); 11: on time (10.0 is not past 10 ms)
+    assert miss_causes(s2e, steal, rq, flt) == {"page_fault": 3, "runqueue_wait": 1, "host_steal": 1,
+                                                "unattributed": 2}
+    assert miss_causes(s2e, steal, rq, flt, available=False)["unattributed"] == 7
+    cpu = np.cumsum(np.full(12, 3_000_000))
+    det = miss_details(s2e, s2e - 0.5, np.full(12, 0.5), np.stack([steal, rq, flt, cpu], axis=1), limit=3)
+    assert [d["row"] for d in det] == [0, 2, 4] and det[2]["steal_ticks"] == 1 and det[1]["on_cpu_ms"] == 3.0
     probe = StallProbe(0)
     if sys.platform == "linux":
         a = probe.read()
         sum(range(200_000))
         b = probe.read()
-        assert probe.available and b[0] >= a[0] >= 0 and b[1] >= a[1] >= 0
+        assert probe.available and all(y >= x >= 0 for x, y in zip(a, b))
     probe.close()
-    assert probe.read() == (0, 0)
+    assert probe.read() == (0, 0, 0, 0)
+
+
+def test_memory_lock_is_taken_and_released_or_reported():
+    from gaittools.runtime.replay import _LockedMemory
+
+    def locked_kb() -> int:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmLck:"):
+                return int(line.split()[1])
+        return 0
+
+    with _LockedMemory(False) as off:
+        assert not off.locked and "false" in off.reason
+    with _LockedMemory(True) as lk:
+        assert lk.locked or lk.reason  # refused (no privilege): said, not raised
+        if lk.locked and sys.platform == "linux":
+            assert locked_kb() > 0
+    if lk.locked and sys.platform == "linux":
+        assert locked_kb() == 0  # released
 
 
 def test_timing_settings_are_checked(tiny_params):

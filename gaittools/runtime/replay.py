@@ -28,6 +28,7 @@ held, in_force), ``cycles_`` and ``updates_`` (DataFrames), ``stats_`` (JSON-rea
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import time
@@ -260,6 +261,47 @@ class _Affinity:
             self.saved = None
 
 
+class _LockedMemory:
+    """Lock the process's pages in RAM for the replay (``mlockall``; what real-time programs do):
+    a page the kernel evicts (file-backed code and data of the interpreter and its libraries: a
+    proactive-reclaim daemon such as DAMON's ``pageout`` does it to pages idle for a while) costs a
+    major fault, milliseconds to tens of milliseconds of disk I/O inside whatever step touches it
+    next. ``MCL_CURRENT | MCL_ONFAULT``: the pages resident now (and those the warm-up faults in) are
+    locked, without reading the rest of every mapped library in. Released afterwards. A system that
+    refuses it (no CAP_IPC_LOCK and a small RLIMIT_MEMLOCK, or not Linux) leaves the replay unlocked;
+    :attr:`locked` and :attr:`reason` say so (the timing figures report it)."""
+
+    MCL_CURRENT, MCL_ONFAULT = 1, 4
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = bool(enabled)
+        self.locked = False
+        self.reason: str | None = None if enabled else "timing.lock_memory is false"
+
+    def __enter__(self):
+        if not self.enabled:
+            return self
+        import ctypes
+        import ctypes.util
+
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            self._libc = libc
+            ok = libc.mlockall(self.MCL_CURRENT | self.MCL_ONFAULT) == 0
+            if not ok and ctypes.get_errno() == errno.EINVAL:  # a kernel without MCL_ONFAULT (< 4.4)
+                ok = libc.mlockall(self.MCL_CURRENT) == 0
+            self.locked = ok
+            if not ok:
+                self.reason = f"mlockall refused: {os.strerror(ctypes.get_errno())}"
+        except (OSError, AttributeError) as exc:  # no libc / no mlockall (not Linux)
+            self.reason = f"mlockall unavailable: {exc}"
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.locked:
+            self._libc.munlockall()
+
+
 class _NoCyclicGC:
     """Pause Python's cyclic garbage collector for the replay (what real-time Python loops do: a
     collection, every few hundred allocations of containers, stalls the step it falls into by up to
@@ -306,6 +348,8 @@ class RealtimeReplay:
         spin; ``"sleep"``: sleep until the tick (the step does the idle-time work itself, inside its
         latency). Without pacing, ``warm`` and ``prepare`` do the idle-time work right after each step.
     idle_lead_s : how long before each tick the idle-time work starts (with pacing).
+    lock_memory : lock the process's pages in RAM during the replay (``mlockall``; see
+        :class:`_LockedMemory`); refused by the system, the replay runs unlocked and says so.
     rt_priority : give the inference thread the real-time FIFO scheduling policy at this priority
         (1-99) during the replay, so other processes cannot preempt a step (None: normal policy).
     progress : show a tqdm bar.
@@ -315,6 +359,7 @@ class RealtimeReplay:
                  duration_s: float | None = 60.0, warmup_s: float = 2.0, wait_for_updates: bool = False,
                  affinity: tuple[int, int] | None = None, recorder: Any = None, wait_timeout_s: float = 120.0,
                  idle: str = "warm", idle_lead_s: float = 0.002, rt_priority: int | None = None,
+                 lock_memory: bool = True,
                  progress: bool = False) -> None:
         if idle not in IDLE_POLICIES:
             raise ReplayError(f"idle: expected one of {list(IDLE_POLICIES)}, got {idle!r}")
@@ -332,6 +377,7 @@ class RealtimeReplay:
         self.idle = idle
         self.idle_lead_s = float(idle_lead_s)
         self.rt_priority = rt_priority
+        self.lock_memory = bool(lock_memory)
         self.progress = progress
 
     def run(self, run: ParticipantRun, frame: pd.DataFrame, *, worker_hook: Any = None) -> RealtimeReplay:
@@ -356,7 +402,8 @@ class RealtimeReplay:
             wk = make_worker(self.worker, spec).start()
         self.worker_ = wk
         try:
-            with _Affinity(infer_core, self.rt_priority), _NoCyclicGC():
+            with _Affinity(infer_core, self.rt_priority), _LockedMemory(self.lock_memory) as locked, _NoCyclicGC():
+                self.memory_locked_ = (locked.locked, locked.reason)
                 mine = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
                 self._core = next(iter(mine)) if len(mine) == 1 else None  # the core the probe reads
                 self._warm_up(est, sched)
@@ -410,6 +457,8 @@ class RealtimeReplay:
         probe = StallProbe(self._core)  # why a step started late: host steal or guest preemption
         steal = np.zeros(n, dtype=np.int64)
         rq_ns = np.zeros(n, dtype=np.int64)
+        majflt = np.zeros(n, dtype=np.int64)
+        on_cpu = np.zeros(n, dtype=np.int64)
 
         def drain() -> None:
             nonlocal died_at
@@ -508,7 +557,7 @@ class RealtimeReplay:
                 if i in start_of:
                     rec.on_cycle_start(start_of[i], est.in_force_, sched, i)
             busy_ms[i] += 1e3 * (time.perf_counter() - t_step)  # the step and the hand-over work after it
-            steal[i], rq_ns[i] = probe.read()
+            steal[i], rq_ns[i], majflt[i], on_cpu[i] = probe.read()
             if hook is not None:
                 hook(self, wk, i)
             t_next += period
@@ -531,6 +580,8 @@ class RealtimeReplay:
         probe.close()
         self.steal_ticks_ = steal
         self.runqueue_ns_ = rq_ns
+        self.major_faults_ = majflt
+        self.on_cpu_ns_ = on_cpu
         self.latency_ms_ = lat
         self.tick_late_ms_ = tick_late_ms
         self.idle_ms_ = idle_ms

@@ -31,7 +31,7 @@ from gaittools.runtime.worker import WORKER_KINDS
 
 SETTINGS_KEYS: dict[str, Any] = {
     "duration_s": 60.0, "warmup_s": 2.0, "pacing": True, "backends": ["numpy"], "worker": "process",
-    "idle": "warm", "idle_lead_s": 0.002, "affinity": [0, 1], "rt_priority": None, "load": False,
+    "idle": "warm", "idle_lead_s": 0.002, "affinity": [0, 1], "rt_priority": None, "lock_memory": True, "load": False,
     "output": "metrics/timing"}
 """Keys of the ``timing:`` params section and their defaults."""
 
@@ -67,6 +67,8 @@ def timing_settings(section: Mapping[str, Any] | None, **overrides: Any) -> dict
     rt = out["rt_priority"]
     if rt is not None and not (isinstance(rt, int) and 1 <= rt <= 99):
         raise ReplayError(f"timing.rt_priority: expected a SCHED_FIFO priority 1-99 or null, got {rt!r}")
+    if not isinstance(out["lock_memory"], bool):
+        raise ReplayError(f"timing.lock_memory: expected true or false, got {out['lock_memory']!r}")
     load = out["load"]
     if load is True:
         out["load"] = [int(aff[1])] if aff is not None else [1]
@@ -111,7 +113,7 @@ def time_architecture(arch: str, *, runs_dir: str | Path, exo: pd.DataFrame, ali
         "note": "wall-clock figures of this machine; not committed, not compared by dvc metrics diff",
         "machine": machine(),
         "settings": {**{k: settings[k] for k in ("duration_s", "warmup_s", "pacing", "worker", "idle",
-                                                 "idle_lead_s", "affinity", "rt_priority", "load")},
+                                                 "idle_lead_s", "affinity", "rt_priority", "lock_memory", "load")},
                      "participants": len(pids)},
         "stage2_config": {pid: r.stage2 for pid, r in runs.items()},
         "backends": {},
@@ -131,16 +133,17 @@ def time_architecture(arch: str, *, runs_dir: str | Path, exo: pd.DataFrame, ali
                                      duration_s=settings["duration_s"], warmup_s=settings["warmup_s"],
                                      idle=settings["idle"], idle_lead_s=float(settings["idle_lead_s"]),
                                      affinity=None if aff is None else (int(aff[0]), int(aff[1])),
-                                     rt_priority=settings["rt_priority"]).run(runs[pid], frames[pid])
+                                     rt_priority=settings["rt_priority"],
+                                     lock_memory=bool(settings["lock_memory"])).run(runs[pid], frames[pid])
                 per[pid] = rep.stats_
             doc["backends"][backend] = {"participants": per, "summary": summarize(per)}
             s = doc["backends"][backend]["summary"]
             if log is not None:
                 a = s["adaptation_ms"]
                 log(f"{arch} {backend}: inference mean {s['inference_mean_ms']['mean']:.3f} ms, p99 "
-                    f"{s['inference_p99_ms']['mean']:.3f} ms, misses {s['misses']}/{s['steps']} (host steal "
-                    f"{s['miss_causes']['host_steal']}, guest {s['miss_causes']['guest_preemption']}, other "
-                    f"{s['miss_causes']['unattributed']}); adaptation "
+                    f"{s['inference_p99_ms']['mean']:.3f} ms, misses {s['misses']}/{s['steps']} ("
+                    + ", ".join(f"{k} {v}" for k, v in s["miss_causes"].items())
+                    + f"; {s['major_faults']} major faults); adaptation "
                     f"{'–' if a['mean'] is None else format(a['mean'], '.1f')} ms mean over {a['n']} updates, "
                     f"max {'–' if a['max'] is None else format(a['max'], '.1f')} ms; late {s['updates']['late']}, "
                     f"skipped {s['updates']['skipped']}, backlog {s['backlog_max']}")

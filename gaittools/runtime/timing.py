@@ -67,6 +67,9 @@ def participant_stats(replay: Any) -> dict[str, Any]:
     period_ms = 1e3 * SAMPLE_PERIOD_S
     steal = np.asarray(getattr(replay, "steal_ticks_", np.zeros(lat.size)), dtype=np.int64)
     rq = np.asarray(getattr(replay, "runqueue_ns_", np.zeros(lat.size)), dtype=np.int64)
+    mf = np.asarray(getattr(replay, "major_faults_", np.zeros(lat.size)), dtype=np.int64)
+    cpu = np.asarray(getattr(replay, "on_cpu_ns_", np.zeros(lat.size)), dtype=np.int64)
+    locked, lock_reason = getattr(replay, "memory_locked_", (False, "unknown"))
     probed = bool(getattr(replay, "probe_available_", False)) and steal.size == lat.size
     tick_ms = float(getattr(replay, "steal_tick_ms_", 10.0))
     return {
@@ -76,8 +79,12 @@ def participant_stats(replay: Any) -> dict[str, Any]:
         "sample_to_estimate_ms": {"mean": _f(s2e.mean()) if s2e.size else None, "p99": _pct(s2e, 99),
                                   "max": _f(s2e.max()) if s2e.size else None},
         "misses": int((s2e > DEADLINE_MS).sum()),
-        "miss_causes": miss_causes(s2e, steal, rq, available=probed),
+        "miss_causes": miss_causes(s2e, steal, rq, mf, available=probed),
+        "memory_locked": bool(locked), "memory_lock_note": lock_reason,
+        "miss_details": miss_details(s2e, late_start, lat, np.stack([steal, rq, mf, cpu], axis=1))
+        if probed else [],
         "stalls": {"probed": probed,
+                   "major_faults": int(mf[-1] - mf[0]) if probed and mf.size else None,
                    "host_steal_ms": _f(tick_ms * (steal[-1] - steal[0])) if probed and steal.size else None,
                    "runqueue_wait_ms": _f(1e-6 * (rq[-1] - rq[0])) if probed and rq.size else None},
         "tick_late_ms_p99": _pct(np.asarray(replay.tick_late_ms_), 99),
@@ -107,37 +114,51 @@ class StallProbe:
     """Per-tick counters that say why a step started late (Linux; elsewhere :attr:`available` is
     False and :meth:`read` returns zeros).
 
+    - **page faults**: the calling thread's major faults (``getrusage(RUSAGE_THREAD)``): a page the
+      kernel had evicted read back from disk inside the loop (``timing.lock_memory`` prevents it);
+    - **run-queue wait**: the calling thread's time runnable but not running
+      (``/proc/thread-self/schedstat``, ns): another task of this system had the core (a SCHED_FIFO
+      priority, ``timing.rt_priority``, removes that), or the host took the virtual CPU while the
+      thread was queued (the kernel's run-queue clock includes steal);
     - **host steal**: the inference core's steal time in ``/proc/stat`` (time the hypervisor ran
       something else on this virtual CPU; the guest cannot prevent it), in clock ticks
-      (``SC_CLK_TCK``, usually 10 ms) — coarse, cumulative;
-    - **guest preemption**: the calling thread's run-queue wait in ``/proc/thread-self/schedstat``
-      (ns: time it was runnable but another task of this system had the core; a SCHED_FIFO priority,
-      ``timing.rt_priority``, removes it).
+      (``SC_CLK_TCK``, usually 10 ms): coarse, a steal shorter than a tick may not show.
 
-    Open it on the inference thread; :meth:`read` is two ``pread`` calls (a few µs), done after
-    each step's hand-over work, off the step's latency."""
+    The thread's on-CPU time (schedstat, ns) is read too: a stall with none of the above and little
+    on-CPU time was spent blocked in this process (the GIL, I/O); one with on-CPU time close to its
+    length was spent "running" as far as this system knows (kernel work in the thread's context, or
+    the host stopping the virtual CPU without reporting steal). :func:`miss_details` lists them.
+
+    Open it on the inference thread; :meth:`read` is two ``pread`` calls and a ``getrusage`` (a few
+    µs), done after each step's hand-over work, off the step's latency."""
 
     def __init__(self, core: int | None) -> None:
+        import resource
+
         self.core = core
         self.tick_ms = 1e3 / os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 10.0
         self._key = (b"cpu " if core is None else b"cpu%d " % int(core))
+        self._rusage = getattr(resource, "RUSAGE_THREAD", None)
         try:
             self._stat = os.open("/proc/stat", os.O_RDONLY)
             self._sched = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
-            self.available = True
+            self.available = self._rusage is not None
             self.read()
         except (OSError, ValueError, IndexError):
             self.available = False
 
-    def read(self) -> tuple[int, int]:
-        """(steal ticks of the core, run-queue wait ns of this thread) so far."""
+    def read(self) -> tuple[int, int, int, int]:
+        """(steal ticks of the core, run-queue wait ns of this thread, its major faults, its on-CPU
+        ns) so far."""
         if not self.available:
-            return 0, 0
+            return 0, 0, 0, 0
+        import resource
+
         st = os.pread(self._stat, 65536, 0)
         i = st.find(self._key)
         steal = int(st[i:st.find(b"\n", i)].split()[8])
-        rq = int(os.pread(self._sched, 256, 0).split()[1])
-        return steal, rq
+        on_cpu, rq = os.pread(self._sched, 256, 0).split()[:2]
+        return steal, int(rq), int(resource.getrusage(self._rusage).ru_majflt), int(on_cpu)
 
     def close(self) -> None:
         if self.available:
@@ -146,22 +167,52 @@ class StallProbe:
             self.available = False
 
 
-def miss_causes(s2e_ms: np.ndarray, steal: np.ndarray, rq_ns: np.ndarray, *, available: bool = True,
-                guest_ms: float = 1.0) -> dict[str, int]:
+MISS_CAUSES: tuple[str, ...] = ("page_fault", "runqueue_wait", "host_steal", "unattributed")
+"""What :func:`miss_causes` attributes a deadline miss to (in this order of precedence)."""
+
+
+def miss_causes(s2e_ms: np.ndarray, steal: np.ndarray, rq_ns: np.ndarray, majflt: np.ndarray | None = None, *,
+                available: bool = True, rq_ms: float = 1.0) -> dict[str, int]:
     """Attribute each deadline miss (``s2e_ms > DEADLINE_MS``) from the :class:`StallProbe` counters
-    read after every step: step ``i``'s interval is from the reading after step ``i - 1`` to the one
-    after step ``i``. ``guest``: the thread waited ≥ ``guest_ms`` on the run queue in it; ``host``:
-    else the core's steal counter advanced; ``unattributed``: neither (or no probe)."""
-    out = {"host_steal": 0, "guest_preemption": 0, "unattributed": 0}
-    for i in np.flatnonzero(np.asarray(s2e_ms) > DEADLINE_MS):
-        if not available or i == 0:
-            out["unattributed"] += 1
-        elif (rq_ns[i] - rq_ns[i - 1]) >= guest_ms * 1e6:
-            out["guest_preemption"] += 1
-        elif steal[i] > steal[i - 1]:
-            out["host_steal"] += 1
-        else:
-            out["unattributed"] += 1
+    read after every step: step ``i``'s interval runs from the reading after step ``i - 1`` to the one
+    after step ``i``. ``page_fault``: the thread took a major fault in it; else ``runqueue_wait``: it
+    waited ≥ ``rq_ms`` on the run queue; else ``host_steal``: the core's steal counter advanced. A
+    miss with none of these right after a miss is the same stall's catch-up (the samples that
+    arrived during it are stepped back to back, each past its deadline) and takes that miss's cause;
+    otherwise ``unattributed`` (also without a probe)."""
+    out = dict.fromkeys(MISS_CAUSES, 0)
+    majflt = np.zeros_like(np.asarray(steal)) if majflt is None else majflt
+    missed = np.asarray(s2e_ms) > DEADLINE_MS
+    prev = None  # the cause of step i - 1 when it missed
+    for i in range(missed.size):
+        if not missed[i]:
+            prev = None
+            continue
+        cause = "unattributed"
+        if available and i > 0:
+            if majflt[i] > majflt[i - 1]:
+                cause = "page_fault"
+            elif (rq_ns[i] - rq_ns[i - 1]) >= rq_ms * 1e6:
+                cause = "runqueue_wait"
+            elif steal[i] > steal[i - 1]:
+                cause = "host_steal"
+            elif prev is not None:
+                cause = prev
+        out[cause] += 1
+        prev = cause
+    return out
+
+
+def miss_details(s2e_ms: np.ndarray, tick_late_ms: np.ndarray, lat_ms: np.ndarray, counters: np.ndarray, *,
+                 limit: int = 20) -> list[dict[str, Any]]:
+    """The first ``limit`` deadline misses with what the :class:`StallProbe` saw in their interval:
+    ``counters`` is (n, 4): steal ticks, run-queue ns, major faults, on-CPU ns after each step."""
+    out = []
+    for i in np.flatnonzero(np.asarray(s2e_ms) > DEADLINE_MS)[:limit]:
+        d = counters[i] - counters[i - 1] if i > 0 else np.zeros(4, dtype=np.int64)
+        out.append({"row": int(i), "sample_to_estimate_ms": _f(s2e_ms[i]), "tick_late_ms": _f(tick_late_ms[i]),
+                    "step_ms": _f(lat_ms[i]), "steal_ticks": int(d[0]), "runqueue_ms": _f(1e-6 * d[1]),
+                    "major_faults": int(d[2]), "on_cpu_ms": _f(1e-6 * d[3])})
     return out
 
 
@@ -190,8 +241,9 @@ def summarize(per_participant: Mapping[str, Mapping[str, Any]]) -> dict[str, Any
         "busy_pct": _mean_sd([p.get("busy_pct", {}).get("mean") for p in ps]),
         "steps": int(steps),
         "misses": int(misses),
-        "miss_causes": {k: int(sum(p.get("miss_causes", {}).get(k, 0) for p in ps))
-                        for k in ("host_steal", "guest_preemption", "unattributed")},
+        "miss_causes": {k: int(sum(p.get("miss_causes", {}).get(k, 0) for p in ps)) for k in MISS_CAUSES},
+        "major_faults": int(sum(p.get("stalls", {}).get("major_faults") or 0 for p in ps)),
+        "memory_locked": all(p.get("memory_locked", False) for p in ps),
         "host_steal_ms": _f(sum(p.get("stalls", {}).get("host_steal_ms") or 0.0 for p in ps)),
         "runqueue_wait_ms": _f(sum(p.get("stalls", {}).get("runqueue_wait_ms") or 0.0 for p in ps)),
         "miss_pct": _f(100.0 * misses / steps) if steps else None,
@@ -234,7 +286,7 @@ def _causes(s: Mapping[str, Any]) -> str:
     c = s.get("miss_causes")
     if not c:
         return "–"
-    return f"{c['host_steal']} / {c['guest_preemption']} / {c['unattributed']} of {s['misses']}"
+    return " / ".join(str(c.get(k, 0)) for k in MISS_CAUSES) + f" of {s['misses']}"
 
 
 def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
@@ -248,15 +300,16 @@ def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
         "step's lateness behind its 10 ms tick plus its latency); the miss rate is pooled (sample-to-estimate",
         f"> {DEADLINE_MS:g} ms). Idle work: the estimator's idle-time work before each step (the deferred",
         "part of the kernel and the warm passes, `timing.idle`), per step; Core busy: the inference core's",
-        "awake share of each 10 ms period. Misses by cause: the host took the core (its steal counter",
-        "advanced), another task of this system had it (run-queue wait ≥ 1 ms), or neither (`StallProbe`).",
+        "awake share of each 10 ms period. Misses by cause (`StallProbe`): a major page fault in the loop,",
+        "a run-queue wait ≥ 1 ms (another task, or the host while queued), the core's steal counter",
+        "advanced (the host ran something else), or none of these; Faults: the loop's major page faults.",
         "Adaptation times are pooled across triggered updates.",
         "",
         "| Model | Backend | Worker | Mean (ms) | p99 (ms) | Sample→estimate p99 (ms) | Miss (%) | "
-        "Misses: host / guest / other | "
+        "Misses: fault / run queue / steal / other | Faults | "
         "Idle work (ms) | Core busy (%) | Adapt. mean (ms) | Adapt. p99 | Adapt. max | Updates | "
         "Skipped (rej./sup.) | Late | Backlog |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     notes = []
     for arch, doc in docs.items():
@@ -268,7 +321,7 @@ def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
                 f"| {ARCH_NAMES.get(arch, arch)} | {backend} | {doc.get('settings', {}).get('worker', '?')} | "
                 f"{_pm(s['inference_mean_ms'], '.3f')} | {_pm(s['inference_p99_ms'], '.3f')} | "
                 f"{_pm(s.get('sample_to_estimate_p99_ms', {}), '.3f')} | "
-                f"{_v(s['miss_pct'], '.2f')} | {_causes(s)} | {_pm(s.get('idle_work_ms', {}), '.3f')} | "
+                f"{_v(s['miss_pct'], '.2f')} | {_causes(s)} | {s.get('major_faults', '–')} | {_pm(s.get('idle_work_ms', {}), '.3f')} | "
                 f"{_pm(s.get('busy_pct', {}), '.1f')} | {_pm(a, '.1f')} | {_v(a['p99'])} | {_v(a['max'])} | "
                 f"{up['triggered']} | {up['skipped']} ({up['rejected']}/{up['superseded']}) | {up['late']} | "
                 f"{s['backlog_max']} |")
@@ -279,6 +332,7 @@ def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
                      f"pacing {'100 Hz' if st.get('pacing') else 'off'}, warm-up {st.get('warmup_s')} s, "
                      f"idle {st.get('idle', '?')} (lead {st.get('idle_lead_s', '?')} s), "
                      f"affinity {st.get('affinity')}, real-time priority {st.get('rt_priority') or 'none'}, "
+                     f"memory {'locked' if st.get('lock_memory') else 'not locked'}, "
                      f"load {st.get('load') or 'none'}; {m.get('cpu')} "
                      f"({m.get('usable_cores')} usable cores, load average at start {m.get('load_average')}).")
     return "\n".join(lines + [""] + notes) + "\n"

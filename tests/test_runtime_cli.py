@@ -183,7 +183,7 @@ def test_memory_lock_is_taken_and_released_or_reported():
     from gaittools.runtime.replay import _LockedMemory
 
     def locked_kb() -> int:
-        for line in open("/proc/self/status"):
+        for line in Path("/proc/self/status").read_text().splitlines():
             if line.startswith("VmLck:"):
                 return int(line.split()[1])
         return 0

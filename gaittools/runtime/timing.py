@@ -302,14 +302,15 @@ def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
         "part of the kernel and the warm passes, `timing.idle`), per step; Core busy: the inference core's",
         "awake share of each 10 ms period. Misses by cause (`StallProbe`): a major page fault in the loop,",
         "a run-queue wait ≥ 1 ms (another task, or the host while queued), the core's steal counter",
-        "advanced (the host ran something else), or none of these; Faults: the loop's major page faults.",
+        "advanced (the host ran something else), or none of these; Faults: the loop's major page faults;",
+        "Host steal: the time the hypervisor took the inference core during the replays (all participants).",
         "Adaptation times are pooled across triggered updates.",
         "",
         "| Model | Backend | Worker | Mean (ms) | p99 (ms) | Sample→estimate p99 (ms) | Miss (%) | "
-        "Misses: fault / run queue / steal / other | Faults | "
+        "Misses: fault / run queue / steal / other | Faults | Host steal (ms) | "
         "Idle work (ms) | Core busy (%) | Adapt. mean (ms) | Adapt. p99 | Adapt. max | Updates | "
         "Skipped (rej./sup.) | Late | Backlog |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     notes = []
     for arch, doc in docs.items():
@@ -321,7 +322,7 @@ def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
                 f"| {ARCH_NAMES.get(arch, arch)} | {backend} | {doc.get('settings', {}).get('worker', '?')} | "
                 f"{_pm(s['inference_mean_ms'], '.3f')} | {_pm(s['inference_p99_ms'], '.3f')} | "
                 f"{_pm(s.get('sample_to_estimate_p99_ms', {}), '.3f')} | "
-                f"{_v(s['miss_pct'], '.2f')} | {_causes(s)} | {s.get('major_faults', '–')} | {_pm(s.get('idle_work_ms', {}), '.3f')} | "
+                f"{_v(s['miss_pct'], '.2f')} | {_causes(s)} | {s.get('major_faults', '–')} | {_v(s.get('host_steal_ms'), '.0f')} | {_pm(s.get('idle_work_ms', {}), '.3f')} | "
                 f"{_pm(s.get('busy_pct', {}), '.1f')} | {_pm(a, '.1f')} | {_v(a['p99'])} | {_v(a['max'])} | "
                 f"{up['triggered']} | {up['skipped']} ({up['rejected']}/{up['superseded']}) | {up['late']} | "
                 f"{s['backlog_max']} |")

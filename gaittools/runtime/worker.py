@@ -289,6 +289,8 @@ def _serve(spec: WorkerSpec, get, put) -> None:
                 break
             if isinstance(item, tuple) and item and item[0] == "die":  # fault injection (tests)
                 raise WorkerError(f"worker told to fail: {item[1]}")
+            if isinstance(item, tuple) and item and item[0] == "noop":  # see ProcessWorker.start
+                continue
             put(("result", trainer.process(item)))
     except BaseException as exc:  # noqa: BLE001 - everything is reported, then the worker ends
         put(("fatal", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
@@ -447,6 +449,11 @@ class ProcessWorker(_WorkerBase):
                 else:
                     os.environ[k] = v
         self._wait_ready()
+        # the inbox's feeder thread (it pickles each cycle and writes it to the pipe) starts with the
+        # first put: start it now, so that it inherits this thread's CPU affinity and scheduling
+        # policy from before a replay pins the inference thread to its core (and maybe gives it
+        # SCHED_FIFO); started later, it would compete with the inference thread on that core
+        self._in.put(("noop", None))
         return self
 
     @property

@@ -627,7 +627,10 @@ class TransformerKernel(Kernel):
         np.matmul(self._std(e[:-1], lay["eps1"]), lay["wqkvT"], out=self._qkv[:-1])
         self._qkv[:-1] += lay["bqkv"]
 
-    def push(self, x: np.ndarray) -> np.ndarray | None:
+    def _push_token(self, x: np.ndarray) -> bool:
+        """The bookkeeping of a push: the sample into the patch ring, the input projection of the
+        patch ending at it into the token ring and, once a window is full, its layer-0 input row
+        (``_e[-1]``: token + positional encoding). True when the window ending here is full."""
         if not self._ready:
             self.prepare()
         self._ready = False
@@ -645,10 +648,15 @@ class TransformerKernel(Kernel):
         self._tp = self._tp + 1 if self._tp + 1 < w else 0
         self.count_ += 1
         if self.count_ < w:
-            return None
+            return False
         # the window's tokens end at t - 116, …, t - 4 (prepared) and t (this sample's token)
+        np.add(tok, self.pe[-1], out=self._e[-1])
+        return True
+
+    def push(self, x: np.ndarray) -> np.ndarray | None:
+        if not self._push_token(x):
+            return None
         e = self._e
-        np.add(tok, self.pe[-1], out=e[-1])
         lay = self.layers[0]
         qkv = self._qkv
         np.matmul(self._std(e[-1:], lay["eps1"]), lay["wqkvT"], out=qkv[-1:])

@@ -182,26 +182,9 @@ class OnnxTransformerKernel(TransformerKernel):
             self._last_h = None
 
     def push(self, x: np.ndarray) -> np.ndarray | None:
-        if not self._ready:
-            self.prepare()
-        self._ready = False
-        z = self.normalize(x)
-        p = self.patch
-        self._raw[self._rp] = z
-        self._raw[self._rp + p] = z
-        s = self._rp + 1
-        self._rp = self._rp + 1 if self._rp + 1 < p else 0
-        w = self.window
-        tok = self.w_in @ self._raw[s:s + p].ravel()
-        tok += self.b_in
-        self._tok[self._tp] = tok
-        self._tok[self._tp + w] = tok
-        self._tp = self._tp + 1 if self._tp + 1 < w else 0
-        self.count_ += 1
-        if self.count_ < w:
+        if not self._push_token(x):
             return None
         e = self._e
-        np.add(tok, self.pe[-1], out=e[-1])
         self._session.run()
         h = np.concatenate([self._ctx, e if self.n_layers > 1 else e[-1:]], axis=-1)
         self._last_h = h

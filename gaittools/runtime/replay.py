@@ -330,7 +330,7 @@ class RealtimeReplay:
 
     Parameters (stored; used by :meth:`run`)
     ----------
-    backend : estimator kernel backend (``numpy``, ``torch``, ``torchscript``, ``window``).
+    backend : estimator kernel backend (``numpy``, ``onnx`` (Transformer), ``torch``, ``torchscript``, ``window``).
     worker : ``"process"``, ``"thread"`` or None (no adaptation: the Stage 1 model throughout).
     pacing : start every step on a 10 ms grid (real time); False: as fast as possible.
     duration_s : replay only the first ``duration_s`` seconds of post-calibration samples (None: all).

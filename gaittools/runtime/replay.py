@@ -409,6 +409,8 @@ class RealtimeReplay:
                 self._warm_up(est, sched)
                 self._loop(est, sched, wk, worker_hook)
         finally:
+            if getattr(self, "_probe", None) is not None:
+                self._probe.close()  # also when the loop raised (idempotent)
             if wk is not None:
                 wk.close()
         return self
@@ -454,7 +456,7 @@ class RealtimeReplay:
         rec = self.recorder
         from gaittools.runtime.timing import StallProbe
 
-        probe = StallProbe(self._core)  # why a step started late: host steal or guest preemption
+        probe = self._probe = StallProbe(self._core)  # why a step started late (closed by run())
         steal = np.zeros(n, dtype=np.int64)
         rq_ns = np.zeros(n, dtype=np.int64)
         majflt = np.zeros(n, dtype=np.int64)

@@ -133,38 +133,46 @@ class StallProbe:
     µs), done after each step's hand-over work, off the step's latency."""
 
     def __init__(self, core: int | None) -> None:
-        import resource
-
         self.core = core
         self.tick_ms = 1e3 / os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 10.0
         self._key = (b"cpu " if core is None else b"cpu%d " % int(core))
-        self._rusage = getattr(resource, "RUSAGE_THREAD", None)
+        self._fds: list[int] = []
+        self.available = False
+        try:
+            import resource
+
+            self._getrusage, self._who = resource.getrusage, resource.RUSAGE_THREAD
+        except (ImportError, AttributeError):  # not Linux
+            return
         try:
             self._stat = os.open("/proc/stat", os.O_RDONLY)
+            self._fds.append(self._stat)
             self._sched = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
-            self.available = self._rusage is not None
+            self._fds.append(self._sched)
+            self.available = True
             self.read()
-        except (OSError, ValueError, IndexError):
-            self.available = False
+        except (OSError, ValueError, IndexError):  # no /proc, no schedstat, an unexpected format
+            self.close()
 
     def read(self) -> tuple[int, int, int, int]:
         """(steal ticks of the core, run-queue wait ns of this thread, its major faults, its on-CPU
         ns) so far."""
         if not self.available:
             return 0, 0, 0, 0
-        import resource
-
         st = os.pread(self._stat, 65536, 0)
         i = st.find(self._key)
+        if i < 0:
+            raise ValueError(f"/proc/stat has no {self._key!r} line")
         steal = int(st[i:st.find(b"\n", i)].split()[8])
         on_cpu, rq = os.pread(self._sched, 256, 0).split()[:2]
-        return steal, int(rq), int(resource.getrusage(self._rusage).ru_majflt), int(on_cpu)
+        return steal, int(rq), int(self._getrusage(self._who).ru_majflt), int(on_cpu)
 
     def close(self) -> None:
-        if self.available:
-            os.close(self._stat)
-            os.close(self._sched)
-            self.available = False
+        """Close the files (idempotent); :meth:`read` returns zeros afterwards."""
+        for fd in self._fds:
+            os.close(fd)
+        self._fds = []
+        self.available = False
 
 
 MISS_CAUSES: tuple[str, ...] = ("page_fault", "runqueue_wait", "host_steal", "unattributed")

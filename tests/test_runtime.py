@@ -70,6 +70,14 @@ def _trial_windows(prepared: pd.DataFrame, trial: str) -> tuple[torch.Tensor, np
 
 
 # --- kernels: exact over a whole recorded trial --------------------------------------------------
+def _random_adapters(model: torch.nn.Module) -> None:
+    """Inject LoRA (r 4, α 8) and give every adapter seeded non-zero values (B starts at zero)."""
+    inject_lora(model, r=4, alpha=8, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        for p in lora_parameters(model):
+            p.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(p.numel()))
+
+
 def _kernel_outputs(kernel, x: torch.Tensor):
     hs, ys = [], []
     for t in range(x.shape[0]):
@@ -135,10 +143,7 @@ def test_onnx_transformer_kernel_equals_the_windowed_model_and_swaps_adapters(la
     pytest.importorskip("onnxruntime", reason="the onnx extra (pip install 'gaittools[onnx]')")
     prepared = rotate_channels(frame, entry)
     model = _model("transformer", {**STUDY_MODELS["transformer"], "n_layers": layers}, prepared)
-    inject_lora(model, r=4, alpha=8, generator=torch.Generator().manual_seed(1))
-    with torch.no_grad():
-        for p in lora_parameters(model):
-            p.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(p.numel()))
+    _random_adapters(model)
     x, wins = _trial_windows(prepared, "NA_T2")
     with torch.no_grad():
         h_ref, y_ref = model.frozen_prefix(wins).numpy(), model(wins).numpy()
@@ -185,10 +190,7 @@ def test_tcn_kernel_equals_the_sequence_form(frame, entry):
 def test_folded_adapters_equal_the_lora_model(arch, frame, entry):
     prepared = rotate_channels(frame, entry)
     model = _model(arch, STUDY_MODELS[arch], prepared)
-    inject_lora(model, r=4, alpha=8, generator=torch.Generator().manual_seed(1))
-    with torch.no_grad():
-        for p in lora_parameters(model):
-            p.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(p.numel()))
+    _random_adapters(model)
     x, wins = _trial_windows(prepared, "NA_T1")
     with torch.no_grad():
         y_ref = model(wins[:300]).numpy()

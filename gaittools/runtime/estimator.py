@@ -212,8 +212,8 @@ class StreamingEstimator:
                     x[6] = theta
                 else:
                     x[6] = raw[6]
-                self._last_acc = x[0:3].copy()
-                self._last_gyr = x[3:6].copy()
+                self._last_acc = x[0:3]  # views: x is new per sample and nothing writes it later
+                self._last_gyr = x[3:6]
                 self._last_pitch = float(x[6])
                 return x, False, self._fallback and self.pitch_source != "complementary"
         return self._prepare_checked(sample)

@@ -410,5 +410,6 @@ timing:
   affinity: [0, 1]             # [inference core, worker core]; null: no pinning
   rt_priority: null            # SCHED_FIFO priority (1-99) of the inference thread during a replay; null: normal policy
   lock_memory: true            # mlockall during a replay: no evicted page read back from disk inside a step
+  witness: true                # a 500 Hz SCHED_FIFO probe on the worker core: tells a miss when the whole machine stalled
   load: false                  # true: busy loop on the worker core (or a list of cores)
   output: metrics/timing       # <arch>.json and table.md: machine-dependent, git-ignored, no DVC out

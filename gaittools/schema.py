@@ -379,6 +379,7 @@ class Timing(_Section):
     affinity: Annotated[list[NonNegInt], Field(min_length=2, max_length=2)] | None = [0, 1]
     rt_priority: Annotated[int, Field(ge=1, le=99)] | None = None
     lock_memory: bool = True
+    witness: bool = True
     load: bool | list[NonNegInt] = False
     output: str = "metrics/timing"
 

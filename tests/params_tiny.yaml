@@ -406,5 +406,6 @@ timing:
   affinity: null
   rt_priority: null
   lock_memory: true
+  witness: true
   load: false
   output: metrics/timing

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -20,7 +21,7 @@ from gaittools.runtime import ReplayError, load_run
 from gaittools.runtime.cli import build_parser, run_cli
 from gaittools.runtime.load import BusyLoad
 from gaittools.runtime.study import time_architecture, timing_settings
-from gaittools.runtime.timing import timing_table
+from gaittools.runtime.timing import summarize, timing_table
 from gaittools.windows import WindowDataset, channel_stats, stats_tensors
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -124,7 +125,8 @@ def test_timing_study_document_and_table(study, tiny_params):
     assert isinstance(p1["memory_locked"], bool) and (p1["memory_locked"] or p1["memory_lock_note"])
     json.dumps(doc, allow_nan=False)
     table = timing_table({"tcn": doc})
-    assert "Misses: fault / run queue / steal / other" in table
+    assert "Misses: machine / fault / run queue / steal / other" in table
+    assert p1["witness"] == {"available": False, "note": "no pacing: no deadlines to explain"}  # tiny: unpaced
     assert "| TCN | numpy | thread |" in table and "| TCN | torch |" in table
 
 
@@ -163,9 +165,17 @@ def test_misses_are_attributed_to_faults_the_run_queue_steal_or_catch_up():
     flt[7:] = 1
     # 0: no reading before it; 2: nothing seen; 4: steal; 5: run queue; 7: a fault, 8 and 9 its
     # catch-up (back to back after it, nothing new seen); 11: on time (10.0 is not past 10 ms)
-    assert miss_causes(s2e, steal, rq, flt) == {"page_fault": 3, "runqueue_wait": 1, "host_steal": 1,
-                                                "unattributed": 2}
+    assert miss_causes(s2e, steal, rq, flt) == {"machine_stall": 0, "page_fault": 3, "runqueue_wait": 1,
+                                                "host_steal": 1, "unattributed": 2}
     assert miss_causes(s2e, steal, rq, flt, available=False)["unattributed"] == 7
+    # the witness saw the other core stopped during 2 and 7: that comes first (7's fault and its
+    # catch-up 8, 9 are the machine's stall), and also without the probe
+    machine = np.zeros(12, dtype=bool)
+    machine[[2, 7]] = True
+    assert miss_causes(s2e, steal, rq, flt, machine=machine) == {"machine_stall": 4, "page_fault": 0,
+                                                                 "runqueue_wait": 1, "host_steal": 1,
+                                                                 "unattributed": 1}
+    assert miss_causes(s2e, steal, rq, flt, available=False, machine=machine)["machine_stall"] == 2
     cpu = np.cumsum(np.full(12, 3_000_000))
     det = miss_details(s2e, s2e - 0.5, np.full(12, 0.5), np.stack([steal, rq, flt, cpu], axis=1), limit=3)
     assert [d["row"] for d in det] == [0, 2, 4] and det[2]["steal_ticks"] == 1 and det[1]["on_cpu_ms"] == 3.0
@@ -216,9 +226,7 @@ def test_timing_settings_are_checked(tiny_params):
 
 
 def test_busy_load_runs_and_ends(tmp_path):
-    import os
-
-    core = sorted(os.sched_getaffinity(0))[-1]
+    core = max(os.sched_getaffinity(0))
     with BusyLoad(cores=[core]) as load:
         time.sleep(0.2)
         procs = list(load.procs_)
@@ -237,3 +245,42 @@ def test_the_replay_parser_loads_no_torch():
             "build_parser(argparse.ArgumentParser()); print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.strip() == "False"
+
+
+@pytest.mark.skipif(sys.platform != "linux" or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux and two usable cores (the witness runs on the second)")
+def test_a_stall_of_both_cores_is_a_machine_stall_and_one_of_the_loop_alone_is_not(study):
+    import signal
+
+    import pandas as pd
+
+    from gaittools.runtime import RealtimeReplay
+
+    run = load_run(study["run_dir"], alignment=study["root"] / "alignment.json")
+    frame = pd.read_parquet(study["root"] / "exo.parquet")
+    frame = frame[frame["participant"] == "S01"].reset_index(drop=True)
+    cores = tuple(sorted(os.sched_getaffinity(0))[:2])
+
+    def hook(rep, wk, i):
+        if i == 40:  # both "cores" stop for 30 ms: the loop (asleep here) and the witness (stopped)
+            pid = rep.stall_witness_.pid
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(0.03)
+            os.kill(pid, signal.SIGCONT)
+        elif i == 70:  # the loop alone stalls 30 ms
+            time.sleep(0.03)
+
+    rep = RealtimeReplay(backend="numpy", worker=None, pacing=True, duration_s=1.0, warmup_s=0.2,
+                         affinity=cores).run(run, frame, worker_hook=hook)
+    s = rep.stats_
+    assert s["witness"]["available"] and s["witness"]["stalls"] >= 1 and s["witness"]["max_ms"] >= 20.0
+    det = {d["row"]: d for d in s["miss_details"]}
+    assert 41 in det and 71 in det  # the sample after each stall is ~20 ms late
+    assert det[41]["other_core_stall_ms"] >= 20.0 and det[71]["other_core_stall_ms"] == 0.0
+    assert s["miss_causes"]["machine_stall"] >= 1
+    assert s["miss_causes"]["machine_stall"] < s["misses"]  # 71 (and its catch-up) are not the machine's
+    w = summarize({"S01": s})["witness"]
+    assert w["participants"] == 1 and w["stalls"] == s["witness"]["stalls"]
+    row = next(r for r in timing_table({"tcn": {"backends": {"numpy": {"summary": summarize({"S01": s})}}}})
+               .splitlines() if r.startswith("| TCN |"))
+    assert f"| {w['stalls']} ({w['max_ms']:.1f})" in row  # the other-core stalls column

@@ -124,7 +124,8 @@ def run_cli(args: argparse.Namespace) -> int:
                              wait_for_updates=bool(args.verify), affinity=None if aff is None else tuple(aff),
                              idle=st["idle"], idle_lead_s=float(st["idle_lead_s"]),
                              rt_priority=st["rt_priority"] if args.rt_priority is None else args.rt_priority,
-                             lock_memory=bool(st["lock_memory"]), recorder=rec, progress=True).run(run, frame)
+                             lock_memory=bool(st["lock_memory"]), witness=bool(st["witness"]), recorder=rec,
+                             progress=True).run(run, frame)
     s = rep.stats_
     inf, up = s["inference_ms"], s["updates"]
     adapt = np.asarray(s["adaptation_ms"])

@@ -352,6 +352,10 @@ class RealtimeReplay:
         :class:`_LockedMemory`); refused by the system, the replay runs unlocked and says so.
     rt_priority : give the inference thread the real-time FIFO scheduling policy at this priority
         (1-99) during the replay, so other processes cannot preempt a step (None: normal policy).
+    witness : with pacing and a worker core (``affinity``), run a
+        :class:`gaittools.runtime.witness.StallWitness` on the worker core during the replay, so that
+        a deadline miss during which that core stopped too is told apart (``machine_stall``); a
+        witness that cannot start leaves the replay without it (:attr:`witness_note_` says why).
     progress : show a tqdm bar.
     """
 
@@ -359,7 +363,7 @@ class RealtimeReplay:
                  duration_s: float | None = 60.0, warmup_s: float = 2.0, wait_for_updates: bool = False,
                  affinity: tuple[int, int] | None = None, recorder: Any = None, wait_timeout_s: float = 120.0,
                  idle: str = "warm", idle_lead_s: float = 0.002, rt_priority: int | None = None,
-                 lock_memory: bool = True,
+                 lock_memory: bool = True, witness: bool = True,
                  progress: bool = False) -> None:
         if idle not in IDLE_POLICIES:
             raise ReplayError(f"idle: expected one of {list(IDLE_POLICIES)}, got {idle!r}")
@@ -378,6 +382,7 @@ class RealtimeReplay:
         self.idle_lead_s = float(idle_lead_s)
         self.rt_priority = rt_priority
         self.lock_memory = bool(lock_memory)
+        self.witness = bool(witness)
         self.progress = progress
 
     def run(self, run: ParticipantRun, frame: pd.DataFrame, *, worker_hook: Any = None) -> RealtimeReplay:
@@ -401,19 +406,45 @@ class RealtimeReplay:
                                          core=worker_core)
             wk = make_worker(self.worker, spec).start()
         self.worker_ = wk
+        witness = None
         try:
+            witness = self._start_witness(infer_core, worker_core)
             with _Affinity(infer_core, self.rt_priority), _LockedMemory(self.lock_memory) as locked, _NoCyclicGC():
                 self.memory_locked_ = (locked.locked, locked.reason)
                 mine = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
                 self._core = next(iter(mine)) if len(mine) == 1 else None  # the core the probe reads
                 self._warm_up(est, sched)
-                self._loop(est, sched, wk, worker_hook)
+                self._loop(est, sched, wk, worker_hook, witness)
         finally:
             if getattr(self, "_probe", None) is not None:
                 self._probe.close()  # also when the loop raised (idempotent)
+            if witness is not None and witness.report_ is None:
+                witness._kill()  # the loop raised: no report wanted
             if wk is not None:
                 wk.close()
         return self
+
+    def _start_witness(self, infer_core: int | None, worker_core: int | None) -> Any:
+        from gaittools.runtime.witness import StallWitness, WitnessError
+
+        self.witness_ = None  # its report, after the loop
+        self.witness_note_ = None
+        self.stall_witness_ = None  # the running witness (its pid, for the tests)
+        if not self.witness:
+            self.witness_note_ = "witness off"
+            return None
+        if not self.pacing:
+            self.witness_note_ = "no pacing: no deadlines to explain"
+            return None
+        if infer_core is None or worker_core is None or infer_core == worker_core:
+            self.witness_note_ = "needs two distinct cores pinned (timing.affinity)"
+            return None
+        try:
+            self.stall_witness_ = StallWitness(worker_core).start()
+            return self.stall_witness_
+        except WitnessError as exc:
+            self.witness_note_ = str(exc)
+            return None
 
     def _warm_up(self, est: StreamingEstimator, sched: Schedule) -> None:
         n = min(int(round(float(self.warmup_s) / SAMPLE_PERIOD_S)), sched.raw.shape[0])
@@ -422,7 +453,7 @@ class RealtimeReplay:
         est.reset()
         est.n_steps_ = est.n_held_ = est.n_pitch_fallback_ = est.n_invalid_ = 0
 
-    def _loop(self, est: StreamingEstimator, sched: Schedule, wk: Any, hook: Any) -> None:
+    def _loop(self, est: StreamingEstimator, sched: Schedule, wk: Any, hook: Any, witness: Any = None) -> None:
         from tqdm import tqdm
 
         n = sched.raw.shape[0]
@@ -495,6 +526,7 @@ class RealtimeReplay:
 
         bar = tqdm(total=n, desc=f"replay {self.backend}", disable=not self.progress, mininterval=1.0)
         t_next = time.perf_counter()
+        self.tick0_ = t_next  # tick i is at tick0_ + i * period (with pacing)
         for i in range(n):
             if self.pacing:
                 now = time.perf_counter()
@@ -577,6 +609,13 @@ class RealtimeReplay:
             drain()
         if rec is not None:
             rec.flush()
+        if witness is not None:
+            from gaittools.runtime.witness import WitnessError
+
+            try:
+                self.witness_ = witness.stop()
+            except WitnessError as exc:
+                self.witness_note_ = str(exc)
         self.probe_available_ = probe.available
         self.steal_tick_ms_ = probe.tick_ms
         probe.close()

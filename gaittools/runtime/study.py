@@ -31,7 +31,8 @@ from gaittools.runtime.worker import WORKER_KINDS
 
 SETTINGS_KEYS: dict[str, Any] = {
     "duration_s": 60.0, "warmup_s": 2.0, "pacing": True, "backends": ["numpy"], "worker": "process",
-    "idle": "warm", "idle_lead_s": 0.002, "affinity": [0, 1], "rt_priority": None, "lock_memory": True, "load": False,
+    "idle": "warm", "idle_lead_s": 0.002, "affinity": [0, 1], "rt_priority": None, "lock_memory": True, "witness": True,
+    "load": False,
     "output": "metrics/timing"}
 """Keys of the ``timing:`` params section and their defaults."""
 
@@ -69,6 +70,8 @@ def timing_settings(section: Mapping[str, Any] | None, **overrides: Any) -> dict
         raise ReplayError(f"timing.rt_priority: expected a SCHED_FIFO priority 1-99 or null, got {rt!r}")
     if not isinstance(out["lock_memory"], bool):
         raise ReplayError(f"timing.lock_memory: expected true or false, got {out['lock_memory']!r}")
+    if not isinstance(out["witness"], bool):
+        raise ReplayError(f"timing.witness: expected true or false, got {out['witness']!r}")
     load = out["load"]
     if load is True:
         out["load"] = [int(aff[1])] if aff is not None else [1]
@@ -113,7 +116,7 @@ def time_architecture(arch: str, *, runs_dir: str | Path, exo: pd.DataFrame, ali
         "note": "wall-clock figures of this machine; not committed, not compared by dvc metrics diff",
         "machine": machine(),
         "settings": {**{k: settings[k] for k in ("duration_s", "warmup_s", "pacing", "worker", "idle",
-                                                 "idle_lead_s", "affinity", "rt_priority", "lock_memory", "load")},
+                                                 "idle_lead_s", "affinity", "rt_priority", "lock_memory", "witness", "load")},
                      "participants": len(pids)},
         "stage2_config": {pid: r.stage2 for pid, r in runs.items()},
         "backends": {},
@@ -134,7 +137,8 @@ def time_architecture(arch: str, *, runs_dir: str | Path, exo: pd.DataFrame, ali
                                      idle=settings["idle"], idle_lead_s=float(settings["idle_lead_s"]),
                                      affinity=None if aff is None else (int(aff[0]), int(aff[1])),
                                      rt_priority=settings["rt_priority"],
-                                     lock_memory=bool(settings["lock_memory"])).run(runs[pid], frames[pid])
+                                     lock_memory=bool(settings["lock_memory"]),
+                                     witness=bool(settings["witness"])).run(runs[pid], frames[pid])
                 per[pid] = rep.stats_
             doc["backends"][backend] = {"participants": per, "summary": summarize(per)}
             s = doc["backends"][backend]["summary"]

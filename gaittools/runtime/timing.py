@@ -72,6 +72,7 @@ def participant_stats(replay: Any) -> dict[str, Any]:
     locked, lock_reason = getattr(replay, "memory_locked_", (False, "unknown"))
     probed = bool(getattr(replay, "probe_available_", False)) and steal.size == lat.size
     tick_ms = float(getattr(replay, "steal_tick_ms_", 10.0))
+    other_ms, witness = _other_core_stalls(replay, s2e)
     return {
         "steps": int(lat.size),
         "inference_ms": {"mean": _f(lat.mean()) if lat.size else None, "p50": _pct(lat, 50), "p99": _pct(lat, 99),
@@ -79,10 +80,11 @@ def participant_stats(replay: Any) -> dict[str, Any]:
         "sample_to_estimate_ms": {"mean": _f(s2e.mean()) if s2e.size else None, "p99": _pct(s2e, 99),
                                   "max": _f(s2e.max()) if s2e.size else None},
         "misses": int((s2e > DEADLINE_MS).sum()),
-        "miss_causes": miss_causes(s2e, steal, rq, mf, available=probed),
+        "miss_causes": miss_causes(s2e, steal, rq, mf, available=probed, machine=other_ms > 0),
         "memory_locked": bool(locked), "memory_lock_note": lock_reason,
-        "miss_details": miss_details(s2e, late_start, lat, np.stack([steal, rq, mf, cpu], axis=1))
-        if probed else [],
+        "miss_details": miss_details(s2e, late_start, lat, np.stack([steal, rq, mf, cpu], axis=1),
+                                     other_core_ms=other_ms) if probed else [],
+        "witness": witness,
         "stalls": {"probed": probed,
                    "major_faults": int(mf[-1] - mf[0]) if probed and mf.size else None,
                    "host_steal_ms": _f(tick_ms * (steal[-1] - steal[0])) if probed and steal.size else None,
@@ -108,6 +110,24 @@ def participant_stats(replay: Any) -> dict[str, Any]:
         "samples": {"held": int(est.n_held_), "pitch_fallback": int(est.n_pitch_fallback_),
                     "invalid": int(est.n_invalid_)},
     }
+
+
+def _other_core_stalls(replay: Any, s2e: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+    """Per step, the longest stall of the witness's core (:mod:`gaittools.runtime.witness`) that
+    overlaps a deadline miss's interval (from the thread's wake-up before its tick to its estimate),
+    in ms (0: none, and for every step that met its deadline); and the witness's summary."""
+    from gaittools.runtime.witness import overlapping_stall_ms
+
+    out = np.zeros(s2e.size)
+    rep = getattr(replay, "witness_", None)
+    tick0 = getattr(replay, "tick0_", None)
+    if rep is None or tick0 is None:
+        return out, {"available": False, "note": getattr(replay, "witness_note_", None) or "no witness"}
+    missed = np.flatnonzero(s2e > DEADLINE_MS)
+    tick = tick0 + missed * SAMPLE_PERIOD_S
+    lead = float(getattr(replay, "idle_lead_s", 0.0)) if getattr(replay, "idle", "sleep") != "sleep" else 0.0
+    out[missed] = overlapping_stall_ms(tick - lead, tick + 1e-3 * s2e[missed], rep.stalls())
+    return out, {"available": True, **rep.summary()}
 
 
 class StallProbe:
@@ -175,19 +195,21 @@ class StallProbe:
         self.available = False
 
 
-MISS_CAUSES: tuple[str, ...] = ("page_fault", "runqueue_wait", "host_steal", "unattributed")
+MISS_CAUSES: tuple[str, ...] = ("machine_stall", "page_fault", "runqueue_wait", "host_steal", "unattributed")
 """What :func:`miss_causes` attributes a deadline miss to (in this order of precedence)."""
 
 
 def miss_causes(s2e_ms: np.ndarray, steal: np.ndarray, rq_ns: np.ndarray, majflt: np.ndarray | None = None, *,
-                available: bool = True, rq_ms: float = 1.0) -> dict[str, int]:
+                available: bool = True, rq_ms: float = 1.0, machine: np.ndarray | None = None) -> dict[str, int]:
     """Attribute each deadline miss (``s2e_ms > DEADLINE_MS``) from the :class:`StallProbe` counters
     read after every step: step ``i``'s interval runs from the reading after step ``i - 1`` to the one
-    after step ``i``. ``page_fault``: the thread took a major fault in it; else ``runqueue_wait``: it
-    waited ≥ ``rq_ms`` on the run queue; else ``host_steal``: the core's steal counter advanced. A
-    miss with none of these right after a miss is the same stall's catch-up (the samples that
-    arrived during it are stepped back to back, each past its deadline) and takes that miss's cause;
-    otherwise ``unattributed`` (also without a probe)."""
+    after step ``i``. ``machine_stall``: ``machine[i]`` (the stall witness on the other core was
+    stopped too during the miss, :mod:`gaittools.runtime.witness`: the whole machine stalled, and the
+    counters below are its symptoms); else ``page_fault``: the thread took a major fault in it; else
+    ``runqueue_wait``: it waited ≥ ``rq_ms`` on the run queue; else ``host_steal``: the core's steal
+    counter advanced. A miss with none of these right after a miss is the same stall's catch-up (the
+    samples that arrived during it are stepped back to back, each past its deadline) and takes that
+    miss's cause; otherwise ``unattributed`` (also without a probe)."""
     out = dict.fromkeys(MISS_CAUSES, 0)
     majflt = np.zeros_like(np.asarray(steal)) if majflt is None else majflt
     missed = np.asarray(s2e_ms) > DEADLINE_MS
@@ -197,7 +219,9 @@ def miss_causes(s2e_ms: np.ndarray, steal: np.ndarray, rq_ns: np.ndarray, majflt
             prev = None
             continue
         cause = "unattributed"
-        if available and i > 0:
+        if machine is not None and machine[i]:
+            cause = "machine_stall"
+        elif available and i > 0:
             if majflt[i] > majflt[i - 1]:
                 cause = "page_fault"
             elif (rq_ns[i] - rq_ns[i - 1]) >= rq_ms * 1e6:
@@ -212,15 +236,17 @@ def miss_causes(s2e_ms: np.ndarray, steal: np.ndarray, rq_ns: np.ndarray, majflt
 
 
 def miss_details(s2e_ms: np.ndarray, tick_late_ms: np.ndarray, lat_ms: np.ndarray, counters: np.ndarray, *,
-                 limit: int = 20) -> list[dict[str, Any]]:
+                 other_core_ms: np.ndarray | None = None, limit: int = 20) -> list[dict[str, Any]]:
     """The first ``limit`` deadline misses with what the :class:`StallProbe` saw in their interval:
-    ``counters`` is (n, 4): steal ticks, run-queue ns, major faults, on-CPU ns after each step."""
+    ``counters`` is (n, 4): steal ticks, run-queue ns, major faults, on-CPU ns after each step;
+    ``other_core_ms`` the witness's longest overlapping stall per step (0: none)."""
     out = []
     for i in np.flatnonzero(np.asarray(s2e_ms) > DEADLINE_MS)[:limit]:
         d = counters[i] - counters[i - 1] if i > 0 else np.zeros(4, dtype=np.int64)
         out.append({"row": int(i), "sample_to_estimate_ms": _f(s2e_ms[i]), "tick_late_ms": _f(tick_late_ms[i]),
                     "step_ms": _f(lat_ms[i]), "steal_ticks": int(d[0]), "runqueue_ms": _f(1e-6 * d[1]),
-                    "major_faults": int(d[2]), "on_cpu_ms": _f(1e-6 * d[3])})
+                    "major_faults": int(d[2]), "on_cpu_ms": _f(1e-6 * d[3]),
+                    "other_core_stall_ms": None if other_core_ms is None else _f(other_core_ms[i])})
     return out
 
 
@@ -255,6 +281,7 @@ def summarize(per_participant: Mapping[str, Mapping[str, Any]]) -> dict[str, Any
         "host_steal_ms": _f(sum(p.get("stalls", {}).get("host_steal_ms") or 0.0 for p in ps)),
         "runqueue_wait_ms": _f(sum(p.get("stalls", {}).get("runqueue_wait_ms") or 0.0 for p in ps)),
         "miss_pct": _f(100.0 * misses / steps) if steps else None,
+        "witness": _witness_summary(ps),
         "adaptation_ms": {"n": int(adapt.size), "mean": _f(adapt.mean()) if adapt.size else None,
                           "sd": _f(adapt.std(ddof=1)) if adapt.size > 1 else None,
                           "p99": _pct(adapt, 99), "max": _f(adapt.max()) if adapt.size else None},
@@ -265,6 +292,16 @@ def summarize(per_participant: Mapping[str, Mapping[str, Any]]) -> dict[str, Any
         "worker_deaths": int(sum(p["worker_died_at_cycle"] is not None for p in ps)),
         "held_samples": int(sum(p["samples"]["held"] for p in ps)),
     }
+
+
+def _witness_summary(ps: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    ws = [p["witness"] for p in ps if p.get("witness", {}).get("available")]
+    if not ws:
+        return {"participants": 0}
+    return {"participants": len(ws), "fifo": all(w["fifo"] for w in ws),
+            "stalls": int(sum(w["stalls"] for w in ws)), "stall_min_ms": ws[0]["stall_min_ms"],
+            "stalls_ge_10ms": int(sum(w["stalls_ge_10ms"] for w in ws)),
+            "max_ms": _f(max(w["max_ms"] for w in ws)), "seconds": _f(sum(w["seconds"] for w in ws))}
 
 
 def machine() -> dict[str, Any]:
@@ -297,6 +334,12 @@ def _causes(s: Mapping[str, Any]) -> str:
     return " / ".join(str(c.get(k, 0)) for k in MISS_CAUSES) + f" of {s['misses']}"
 
 
+def _witness_cell(w: Mapping[str, Any]) -> str:
+    if not w.get("participants"):
+        return "–"
+    return f"{w['stalls']} ({_v(w.get('max_ms'))}){'' if w.get('fifo') else ' (no FIFO)'}"
+
+
 def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
     """Markdown timing table from ``{arch: metrics/timing/<arch>.json document}``."""
     lines = [
@@ -308,17 +351,20 @@ def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
         "step's lateness behind its 10 ms tick plus its latency); the miss rate is pooled (sample-to-estimate",
         f"> {DEADLINE_MS:g} ms). Idle work: the estimator's idle-time work before each step (the deferred",
         "part of the kernel and the warm passes, `timing.idle`), per step; Core busy: the inference core's",
-        "awake share of each 10 ms period. Misses by cause (`StallProbe`): a major page fault in the loop,",
-        "a run-queue wait ≥ 1 ms (another task, or the host while queued), the core's steal counter",
-        "advanced (the host ran something else), or none of these; Faults: the loop's major page faults;",
-        "Host steal: the time the hypervisor took the inference core during the replays (all participants).",
+        "awake share of each 10 ms period. Misses by cause: the other core stopped too (the stall witness,",
+        "a 500 Hz SCHED_FIFO probe on the worker core, could not run for ≥ 5 ms during the miss: the whole",
+        "machine stalled), else (`StallProbe`) a major page fault in the loop, a run-queue wait ≥ 1 ms",
+        "(another task, or the host while queued), the core's steal counter advanced (the host ran",
+        "something else), or none of these; Faults: the loop's major page faults; Host steal: the time the",
+        "hypervisor took the inference core during the replays (all participants); Other-core stalls: the",
+        "witness's stalls ≥ 5 ms over the replays (with a miss or not), and the longest.",
         "Adaptation times are pooled across triggered updates.",
         "",
         "| Model | Backend | Worker | Mean (ms) | p99 (ms) | Sample→estimate p99 (ms) | Miss (%) | "
-        "Misses: fault / run queue / steal / other | Faults | Host steal (ms) | "
+        "Misses: machine / fault / run queue / steal / other | Faults | Host steal (ms) | Other-core stalls (max ms) | "
         "Idle work (ms) | Core busy (%) | Adapt. mean (ms) | Adapt. p99 | Adapt. max | Updates | "
         "Skipped (rej./sup.) | Late | Backlog |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     notes = []
     for arch, doc in docs.items():
@@ -330,7 +376,9 @@ def timing_table(docs: Mapping[str, Mapping[str, Any]]) -> str:
                 f"| {ARCH_NAMES.get(arch, arch)} | {backend} | {doc.get('settings', {}).get('worker', '?')} | "
                 f"{_pm(s['inference_mean_ms'], '.3f')} | {_pm(s['inference_p99_ms'], '.3f')} | "
                 f"{_pm(s.get('sample_to_estimate_p99_ms', {}), '.3f')} | "
-                f"{_v(s['miss_pct'], '.2f')} | {_causes(s)} | {s.get('major_faults', '–')} | {_v(s.get('host_steal_ms'), '.0f')} | {_pm(s.get('idle_work_ms', {}), '.3f')} | "
+                f"{_v(s['miss_pct'], '.2f')} | {_causes(s)} | {s.get('major_faults', '–')} | "
+                f"{_v(s.get('host_steal_ms'), '.0f')} | {_witness_cell(s.get('witness', {}))} | "
+                f"{_pm(s.get('idle_work_ms', {}), '.3f')} | "
                 f"{_pm(s.get('busy_pct', {}), '.1f')} | {_pm(a, '.1f')} | {_v(a['p99'])} | {_v(a['max'])} | "
                 f"{up['triggered']} | {up['skipped']} ({up['rejected']}/{up['superseded']}) | {up['late']} | "
                 f"{s['backlog_max']} |")

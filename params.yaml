@@ -405,7 +405,7 @@ timing:
   pacing: true                 # real 100 Hz pacing (false: as fast as possible)
   backends: [numpy, onnx]      # numpy | onnx (Transformer only: its step as one ONNX Runtime call) | torch (eager) | torchscript (frozen prefix) | window; each ~35 s per participant
   worker: process              # process | thread | none: where Stage 2 updates run
-  idle: warm                   # between samples: warm (idle-time work, then warm passes until the tick) | prepare (idle-time work only) | sleep
+  idle: spin                   # between samples: spin (busy-wait, then idle-time work and warm passes until the tick: the core never idles, 100 % busy) | warm (the same, sleeping first) | prepare | sleep
   idle_lead_s: 0.002           # the idle-time work starts this long before each 10 ms tick
   affinity: [0, 1]             # [inference core, worker core]; null: no pinning
   rt_priority: null            # SCHED_FIFO priority (1-99) of the inference thread during a replay; null: normal policy

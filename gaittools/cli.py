@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("--rate", type=float, default=100.0, help="wake-ups per second per core (default 100)")
     pc.add_argument("--cores", type=int, nargs="+", default=None, help="cores (default: every usable one)")
     pc.add_argument("--rt-priority", type=int, default=90, help="SCHED_FIFO priority (0: the normal policy)")
+    pc.add_argument("--spin", action="store_true",
+                    help="busy-wait to each tick instead of sleeping (what timing.idle: spin gets)")
     pc.add_argument("--json", default=None, metavar="PATH", help="also write the figures as JSON")
     return parser
 
@@ -110,7 +112,7 @@ def _platform_check(args: argparse.Namespace) -> int:
     if not 0 <= args.rt_priority <= 99:
         raise ValueError(f"--rt-priority: expected 0 (normal policy) or a SCHED_FIFO priority 1-99, got {args.rt_priority}")
     doc = platform_check(args.cores, seconds=args.seconds, period_s=1.0 / args.rate,
-                         rt_priority=args.rt_priority or None)
+                         rt_priority=args.rt_priority or None, spin=args.spin)
     print(format_platform_check(doc))
     if args.json:
         write_json(args.json, doc)

@@ -374,7 +374,7 @@ class Timing(_Section):
     pacing: bool = True
     backends: Annotated[list[Literal["numpy", "onnx", "torch", "torchscript", "window"]], Field(min_length=1)] = ["numpy"]
     worker: Literal["process", "thread", "none"] | None = "process"
-    idle: Literal["warm", "prepare", "sleep"] = "warm"
+    idle: Literal["warm", "spin", "prepare", "sleep"] = "warm"
     idle_lead_s: Annotated[float, Field(ge=0.0, lt=0.01)] = 0.002
     affinity: Annotated[list[NonNegInt], Field(min_length=2, max_length=2)] | None = [0, 1]
     rt_priority: Annotated[int, Field(ge=1, le=99)] | None = None

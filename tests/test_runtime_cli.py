@@ -284,3 +284,30 @@ def test_a_stall_of_both_cores_is_a_machine_stall_and_one_of_the_loop_alone_is_n
     row = next(r for r in timing_table({"tcn": {"backends": {"numpy": {"summary": summarize({"S01": s})}}}})
                .splitlines() if r.startswith("| TCN |"))
     assert f"| {w['stalls']} ({w['max_ms']:.1f})" in row  # the other-core stalls column
+
+
+def test_spin_keeps_the_inference_core_awake_and_refuses_a_throttled_fifo_priority(study):
+    import pandas as pd
+
+    from gaittools.runtime import RealtimeReplay
+    from gaittools.runtime.replay import spin_conflict
+
+    assert spin_conflict("warm", 10) is None and spin_conflict("spin", None) is None
+    if spin_conflict("spin", 10) is not None:  # the kernel's default real-time throttling (Linux)
+        assert "sched_rt_runtime_us" in spin_conflict("spin", 10)
+        with pytest.raises(ReplayError, match="throttled"):
+            RealtimeReplay(idle="spin", rt_priority=10)
+        with pytest.raises(ReplayError, match="timing.rt_priority"):
+            timing_settings({"idle": "spin", "rt_priority": 10})
+    run = load_run(study["run_dir"], alignment=study["root"] / "alignment.json")
+    frame = pd.read_parquet(study["root"] / "exo.parquet")
+    frame = frame[frame["participant"] == "S01"].reset_index(drop=True)
+    # no worker: the predictions cannot depend on when an update came back
+    reps = {idle: RealtimeReplay(backend="numpy", worker=None, pacing=True, duration_s=0.8, warmup_s=0.2,
+                                 idle=idle, witness=False).run(run, frame) for idle in ("spin", "warm")}
+    spin, warm = reps["spin"].stats_, reps["warm"].stats_
+    assert spin["steps"] == warm["steps"] == 80
+    assert spin["busy_pct"]["mean"] > 90.0 > warm["busy_pct"]["mean"]  # awake the whole period, or not
+    assert spin["idle"]["work_ms_mean"] < 5.0  # the idle-time work alone, not the spin
+    assert spin["witness"] == {"available": False, "note": "witness off"}
+    np.testing.assert_array_equal(reps["spin"].predictions_, reps["warm"].predictions_)

@@ -97,3 +97,15 @@ def test_platform_check_command(tmp_path, capsys):
     assert list(doc["cores"]) == [str(max(os.sched_getaffinity(0)))] and doc["period_ms"] == 10.0
     assert main(["platform-check", "--rate", "0"]) == 2
     assert "--rate" in capsys.readouterr().err
+
+
+@linux_only
+def test_a_spinning_witness_never_sleeps_and_refuses_a_fifo_priority():
+    with pytest.raises(WitnessError, match="throttled"):
+        StallWitness(None, rt_priority=1, spin=True)
+    core = max(os.sched_getaffinity(0))
+    doc = platform_check([core], seconds=0.4, period_s=0.01, spin=True, progress=False)
+    s = doc["cores"][str(core)]
+    assert doc["spin"] is True and doc["rt_priority"] is None and not s["fifo"]
+    assert s["cpu_pct"] > 50.0  # busy-waiting: the core stays awake (sleeping it is ~0.5 %)
+    assert "busy-waiting" in format_platform_check(doc)

@@ -55,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--period-s", type=float, default=0.001)
     p.add_argument("--record-ms", type=float, default=1.0)
     p.add_argument("--rt-priority", type=int, default=None)
+    p.add_argument("--spin", action="store_true", help="busy-wait to each tick instead of sleeping (the core never idles)")
     a = p.parse_args(argv)
     got = _setup(a.core, a.rt_priority)
     period, record = float(a.period_s), 1e-3 * float(a.record_ms)
@@ -71,9 +72,13 @@ def main(argv: list[str] | None = None) -> int:
     t_first = t_next
     cpu0 = time.process_time()
     while True:
-        d = t_next - perf()
-        if d > 0:
-            sleep(d)
+        if a.spin:
+            while perf() < t_next:
+                pass
+        else:
+            d = t_next - perf()
+            if d > 0:
+                sleep(d)
         t = perf()
         ticks += 1
         late = t - t_next

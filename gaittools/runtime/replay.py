@@ -60,8 +60,26 @@ class ReplayError(ValueError):
     """A run folder or table cannot be replayed (the message names the file, column or key)."""
 
 
-IDLE_POLICIES: tuple[str, ...] = ("warm", "prepare", "sleep")
+IDLE_POLICIES: tuple[str, ...] = ("warm", "spin", "prepare", "sleep")
 """What the inference core does between steps (see :class:`RealtimeReplay`)."""
+
+
+def spin_conflict(idle: str, rt_priority: int | None) -> str | None:
+    """Why ``idle="spin"`` cannot go with ``rt_priority`` here (None: it can). A SCHED_FIFO thread
+    that never sleeps is throttled by the kernel: it loses its core for ``sched_rt_period_us -
+    sched_rt_runtime_us`` every period (50 ms a second by default: a 50 ms stall every second)."""
+    if idle != "spin" or rt_priority is None:
+        return None
+    try:
+        runtime = int(Path("/proc/sys/kernel/sched_rt_runtime_us").read_text().split()[0])
+    except (OSError, ValueError, IndexError):  # not Linux, or not readable: assume the default
+        runtime = 950_000
+    if runtime == -1:
+        return None
+    return (f"idle 'spin' with a SCHED_FIFO priority ({rt_priority}) would be throttled by the kernel "
+            f"(kernel.sched_rt_runtime_us = {runtime}: a real-time thread that never sleeps loses its core "
+            "for the rest of every period, 50 ms a second by default); set rt_priority to null, or idle to "
+            "warm, or lift the limit with `sysctl kernel.sched_rt_runtime_us=-1`")
 
 
 # --- inputs ------------------------------------------------------------------------------------
@@ -345,8 +363,11 @@ class RealtimeReplay:
         (:meth:`StreamingEstimator.prepare`), then run warm passes (:meth:`StreamingEstimator.warm`)
         while one still fits before the tick, and spin the rest: the step finds its code and weights
         in the caches; ``"prepare"``: the idle-time work at ``idle_lead_s`` before the tick, then
-        spin; ``"sleep"``: sleep until the tick (the step does the idle-time work itself, inside its
-        latency). Without pacing, ``warm`` and ``prepare`` do the idle-time work right after each step.
+        spin; ``"spin"``: as ``warm``, but busy-wait instead of sleeping, so the core never idles (a
+        virtual CPU that halts can be woken late by its host; the price is the whole core, busy
+        100 %; not with ``rt_priority``, which the kernel would throttle); ``"sleep"``: sleep until
+        the tick (the step does the idle-time work itself, inside its latency). Without pacing,
+        ``warm``, ``spin`` and ``prepare`` do the idle-time work right after each step.
     idle_lead_s : how long before each tick the idle-time work starts (with pacing).
     lock_memory : lock the process's pages in RAM during the replay (``mlockall``; see
         :class:`_LockedMemory`); refused by the system, the replay runs unlocked and says so.
@@ -367,6 +388,9 @@ class RealtimeReplay:
                  progress: bool = False) -> None:
         if idle not in IDLE_POLICIES:
             raise ReplayError(f"idle: expected one of {list(IDLE_POLICIES)}, got {idle!r}")
+        why = spin_conflict(idle, rt_priority)
+        if why:
+            raise ReplayError(why)
         if not (isinstance(idle_lead_s, (int, float)) and 0.0 <= idle_lead_s < SAMPLE_PERIOD_S):
             raise ReplayError(f"idle_lead_s: expected seconds in [0, {SAMPLE_PERIOD_S}), got {idle_lead_s!r}")
         self.backend = backend
@@ -525,18 +549,28 @@ class RealtimeReplay:
                 dropped += 1
 
         bar = tqdm(total=n, desc=f"replay {self.backend}", disable=not self.progress, mininterval=1.0)
+        yield_ = getattr(os, "sched_yield", lambda: None)
         t_next = time.perf_counter()
         self.tick0_ = t_next  # tick i is at tick0_ + i * period (with pacing)
         for i in range(n):
             if self.pacing:
                 now = time.perf_counter()
                 wake = t_next - (lead if idle != "sleep" else 0.0)
-                if wake > now:
-                    time.sleep(wake - now)
-                t_wake = time.perf_counter()
+                if idle == "spin":  # the core stays awake: busy from the end of the last step
+                    while time.perf_counter() < wake:
+                        # not time.sleep(0): that sleeps the timer slack (~80 µs measured), the core
+                        # may halt; sched_yield (0.4 µs) releases the GIL (the worker's feeder
+                        # thread) and serves a task queued on this core now, not inside a step
+                        yield_()
+                    t_wake = now
+                else:
+                    if wake > now:
+                        time.sleep(wake - now)
+                    t_wake = time.perf_counter()
+                t_work = time.perf_counter()
                 if idle != "sleep":
                     est.prepare()
-                    if idle == "warm":
+                    if idle in ("warm", "spin"):
                         while True:
                             t0 = time.perf_counter()
                             if t0 + warm_est > t_next or not est.warm():
@@ -546,7 +580,7 @@ class RealtimeReplay:
                             warm_mean = d if warm_mean == 0.0 else 0.9 * warm_mean + 0.1 * d
                             warm_est = 1.5 * warm_mean
                             warm_n[i] += 1
-                    idle_ms[i] = 1e3 * (time.perf_counter() - t_wake)
+                    idle_ms[i] = 1e3 * (time.perf_counter() - t_work)
                     while time.perf_counter() < t_next:  # spin the rest (short)
                         pass
                 t_tick = time.perf_counter()
@@ -677,4 +711,4 @@ class RealtimeReplay:
 
 
 __all__ = ["ParticipantRun", "RealtimeReplay", "ReplayError", "Schedule", "build_schedule", "evaluated_rows",
-           "load_run", "offline_predictions"]
+           "load_run", "offline_predictions", "spin_conflict"]

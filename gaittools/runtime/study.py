@@ -25,6 +25,7 @@ from gaittools.runtime.replay import (
     RealtimeReplay,
     ReplayError,
     load_run,
+    spin_conflict,
 )
 from gaittools.runtime.timing import machine, summarize
 from gaittools.runtime.worker import WORKER_KINDS
@@ -59,6 +60,9 @@ def timing_settings(section: Mapping[str, Any] | None, **overrides: Any) -> dict
         out["worker"] = None
     if out["idle"] not in IDLE_POLICIES:
         raise ReplayError(f"timing.idle: expected one of {list(IDLE_POLICIES)}, got {out['idle']!r}")
+    why = spin_conflict(out["idle"], out["rt_priority"])
+    if why:
+        raise ReplayError(f"timing.idle / timing.rt_priority: {why}")
     lead = out["idle_lead_s"]
     if not (isinstance(lead, (int, float)) and not isinstance(lead, bool) and 0.0 <= lead < SAMPLE_PERIOD_S):
         raise ReplayError(f"timing.idle_lead_s: expected seconds in [0, {SAMPLE_PERIOD_S}), got {lead!r}")

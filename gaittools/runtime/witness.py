@@ -102,13 +102,17 @@ class StallWitness:
     waiting for other tasks of its core, so an overlapping stall means less)."""
 
     def __init__(self, core: int | None, *, period_s: float = WITNESS_PERIOD_S, record_ms: float = RECORD_MS,
-                 rt_priority: int | None = WITNESS_RT_PRIORITY) -> None:
+                 rt_priority: int | None = WITNESS_RT_PRIORITY, spin: bool = False) -> None:
         if not (isinstance(period_s, (int, float)) and 0.0 < period_s <= SAMPLE_PERIOD_S):
             raise WitnessError(f"witness period: expected seconds in (0, {SAMPLE_PERIOD_S}], got {period_s!r}")
         self.core = core
         self.period_s = float(period_s)
         self.record_ms = float(record_ms)
         self.rt_priority = rt_priority
+        self.spin = bool(spin)
+        if self.spin and rt_priority is not None:
+            raise WitnessError("witness: spin with a SCHED_FIFO priority would be throttled by the kernel "
+                               "(50 ms a second by default); use rt_priority None")
         self._proc: subprocess.Popen | None = None
         self.report_: WitnessReport | None = None
 
@@ -125,6 +129,8 @@ class StallWitness:
             cmd += ["--core", str(int(self.core))]
         if self.rt_priority is not None:
             cmd += ["--rt-priority", str(int(self.rt_priority))]
+        if self.spin:
+            cmd += ["--spin"]
         try:
             self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                           stderr=subprocess.PIPE, text=True, close_fds=True)
@@ -204,15 +210,17 @@ def overlapping_stall_ms(start: np.ndarray, end: np.ndarray, stalls: np.ndarray)
 
 
 def platform_check(cores: Sequence[int | None] | None = None, *, seconds: float = 60.0,
-                   period_s: float = SAMPLE_PERIOD_S, rt_priority: int | None = 90,
+                   period_s: float = SAMPLE_PERIOD_S, rt_priority: int | None = 90, spin: bool = False,
                    progress: bool = True) -> dict[str, Any]:
     """One witness per core, all at once, for ``seconds`` with nothing else running from here: per
     core the wake-ups, how many came ≥ 1 ms and ≥ 10 ms late (the deadline misses an empty loop at
     this rate has) and the longest; and the stalls ≥ :data:`MACHINE_STALL_MS` seen on every core
-    at once (the machine stopped). ``period_s`` 0.01 is the paper's 100 Hz."""
+    at once (the machine stopped). ``period_s`` 0.01 is the paper's 100 Hz. ``spin``: busy-wait to
+    each tick instead of sleeping (the cores never idle; the normal policy, since the kernel throttles
+    a real-time task that never sleeps): what ``timing.idle: spin`` gets from this machine."""
     if cores is None:
         cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
-    ws = [StallWitness(c, period_s=period_s, rt_priority=rt_priority) for c in cores]
+    ws = [StallWitness(c, period_s=period_s, rt_priority=None if spin else rt_priority, spin=spin) for c in cores]
     started: list[StallWitness] = []
     try:
         for w in ws:
@@ -242,20 +250,23 @@ def platform_check(cores: Sequence[int | None] | None = None, *, seconds: float 
             for r in reps[1:]:
                 hit &= overlapping_stall_ms(st0[:, 0], st0[:, 1], r.stalls()) > 0
             together = int(hit.sum())
-    return {"seconds": float(seconds), "period_ms": 1e3 * period_s, "rt_priority": rt_priority, "cores": per,
+    return {"seconds": float(seconds), "period_ms": 1e3 * period_s, "rt_priority": None if spin else rt_priority,
+            "spin": bool(spin), "cores": per,
             "stalls_on_every_core": together,
             "misses_empty_loop": {c: s["stalls_ge_10ms"] for c, s in per.items()}}
 
 
 def format_platform_check(doc: dict[str, Any]) -> str:
     """The :func:`platform_check` result as a few lines of text."""
+    how = ("busy-waiting to each tick, normal policy" if doc.get("spin")
+           else f"sleeping to each tick, SCHED_FIFO {doc['rt_priority']} where allowed")
     lines = [(f"platform check: {doc['seconds']:.0f} s, an empty loop at {1e3 / doc['period_ms']:.0f} Hz per core "
-              f"(SCHED_FIFO {doc['rt_priority']} where allowed, memory locked where allowed)")]
+              f"({how}, memory locked where allowed)")]
     for c, s in doc["cores"].items():
         lines.append(f"  core {c}: {s['ticks']} wake-ups, late >= 1 ms: {s['late_ge_1ms']}, >= 10 ms (a missed "
                      f"deadline): {s['stalls_ge_10ms']}, longest {s['max_ms']:.1f} ms, witness CPU "
                      f"{s['cpu_pct'] or 0.0:.2f} %"
-                     f"{'' if s['fifo'] else ' (normal policy: FIFO refused)'}")
+                     f"{'' if s['fifo'] or doc.get('spin') else ' (normal policy: FIFO refused)'}")
     if len(doc["cores"]) > 1:
         lines.append(f"  stalls >= {MACHINE_STALL_MS:g} ms on every core at once (the machine stopped): "
                      f"{doc['stalls_on_every_core']}")

@@ -14,7 +14,11 @@ from __future__ import annotations
 
 import argparse
 
-from gaittools.runtime.witness import WITNESS_PERIOD_S, format_platform_check, platform_check
+from gaittools.runtime.witness import (
+    WITNESS_PERIOD_S,
+    format_platform_check,
+    platform_check,
+)
 
 
 def main() -> None:

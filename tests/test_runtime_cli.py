@@ -311,3 +311,29 @@ def test_spin_keeps_the_inference_core_awake_and_refuses_a_throttled_fifo_priori
     assert spin["idle"]["work_ms_mean"] < 5.0  # the idle-time work alone, not the spin
     assert spin["witness"] == {"available": False, "note": "witness off"}
     np.testing.assert_array_equal(reps["spin"].predictions_, reps["warm"].predictions_)
+
+
+@pytest.mark.skipif(sys.platform != "linux" or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux and two usable cores (the witness runs on the second)")
+def test_a_replay_that_fails_leaves_no_witness_behind(study):
+    import pandas as pd
+
+    from gaittools.runtime import RealtimeReplay
+
+    run = load_run(study["run_dir"], alignment=study["root"] / "alignment.json")
+    frame = pd.read_parquet(study["root"] / "exo.parquet")
+    frame = frame[frame["participant"] == "S01"].reset_index(drop=True)
+    seen = {}
+
+    def hook(rep, wk, i):
+        if i == 5:
+            seen["pid"] = rep.stall_witness_.pid
+            raise RuntimeError("hook failed")
+
+    rep = RealtimeReplay(backend="numpy", worker=None, pacing=True, duration_s=0.5, warmup_s=0.1,
+                         affinity=tuple(sorted(os.sched_getaffinity(0))[:2]))
+    with pytest.raises(RuntimeError, match="hook failed"):
+        rep.run(run, frame, worker_hook=hook)
+    assert seen["pid"] is not None and rep.stall_witness_.pid is None  # killed and reaped
+    with pytest.raises(ProcessLookupError):
+        os.kill(seen["pid"], 0)

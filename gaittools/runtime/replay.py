@@ -443,7 +443,7 @@ class RealtimeReplay:
             if getattr(self, "_probe", None) is not None:
                 self._probe.close()  # also when the loop raised (idempotent)
             if witness is not None and witness.report_ is None:
-                witness._kill()  # the loop raised: no report wanted
+                witness.abort()  # the loop raised: no report wanted
             if wk is not None:
                 wk.close()
         return self

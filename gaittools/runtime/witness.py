@@ -43,7 +43,8 @@ from gaittools.conventions import DEADLINE_MS, SAMPLE_PERIOD_S
 CHILD = Path(__file__).with_name("_witness_child.py")
 WITNESS_PERIOD_S = 0.002
 """The witness's grid: a stall of D ms shows as a wake-up at least D - 2 ms late (a 10 ms stall as
-≥ 8 ms, above :data:`MACHINE_STALL_MS`); 500 wake-ups a second cost it about 2 % of its core."""
+≥ 8 ms, above :data:`MACHINE_STALL_MS`); 500 wake-ups a second cost it 1–2 % of its core (measured
+in the timing runs)."""
 RECORD_MS = 1.0
 """Wake-ups at least this late are recorded."""
 MACHINE_STALL_MS = 5.0
@@ -141,12 +142,13 @@ class StallWitness:
         try:
             self._ready = json.loads(line)["ready"]
         except (ValueError, KeyError, TypeError):
-            err = self._kill()
+            err = self.abort()
             raise WitnessError(f"stall witness: no ready line from {CHILD} within {START_TIMEOUT_S:.0f} s "
                                f"(got {line!r}; stderr: {err.strip()[-500:]!r})") from None
         return self
 
-    def _kill(self) -> str:
+    def abort(self) -> str:
+        """Kill the process without a report (a failed start, or the caller failed); its stderr."""
         p = self._proc
         if p is None:
             return ""
@@ -168,7 +170,7 @@ class StallWitness:
         try:
             out, err = p.communicate(input="stop\n", timeout=START_TIMEOUT_S)
         except subprocess.TimeoutExpired:
-            err = self._kill()
+            err = self.abort()
             raise WitnessError(f"stall witness (pid {p.pid}) did not stop within {START_TIMEOUT_S:.0f} s") from None
         self._proc = None
         try:
@@ -193,7 +195,7 @@ class StallWitness:
     def __exit__(self, *exc) -> None:
         if self._proc is not None:
             if exc and exc[0] is not None:
-                self._kill()  # the body failed: do not wait for a report
+                self.abort()  # the body failed: do not wait for a report
             else:
                 self.stop()
 
@@ -240,7 +242,7 @@ def platform_check(cores: Sequence[int | None] | None = None, *, seconds: float 
     finally:
         for w in started:
             if w.report_ is None:
-                w._kill()
+                w.abort()
     per = {str(r.core): r.summary() for r in reps}
     together = 0
     if len(reps) > 1:

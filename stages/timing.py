@@ -10,7 +10,7 @@ whose JSON is there).
 These figures are wall-clock times of this machine: they are git-ignored and NOT declared as DVC
 outs or metrics (a cache: false out would put their hash into dvc.lock, which then changes on every
 run). ``--load`` adds a busy loop on the worker core (the "loaded second core" table); ``--out``
-writes elsewhere (e.g. ``metrics/timing/loaded``); ``--idle spin`` overrides ``timing.idle``. Logic: :func:`gaittools.runtime.study.time_architecture`.
+writes elsewhere (e.g. ``metrics/timing/loaded``); ``--idle spin`` overrides ``timing.idle``, ``--backends torch`` ``timing.backends``. Logic: :func:`gaittools.runtime.study.time_architecture`.
 """
 
 from __future__ import annotations
@@ -43,10 +43,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--load", action="store_true", help="busy-loop the worker core during the replays")
     ap.add_argument("--out", default=None, help="output folder (default timing.output)")
     ap.add_argument("--idle", default=None, help="override timing.idle (warm | spin | prepare | sleep)")
+    ap.add_argument("--backends", nargs="+", default=None, help="override timing.backends (e.g. torch)")
     args = ap.parse_args(argv[1:])
     params = load_params(args.params)
     torch.set_num_threads(1)
-    settings = timing_settings(params.get("timing"), load=True if args.load else None, idle=args.idle)
+    settings = timing_settings(params.get("timing"), load=True if args.load else None, idle=args.idle,
+                               backends=args.backends)
     out = Path(args.out or settings["output"])
     exo = pd.read_parquet(params["data"]["interim_exo"])
     doc = time_architecture(args.arch, runs_dir=RUNS, exo=exo, alignment=params["align"]["output"],

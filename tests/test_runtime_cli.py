@@ -247,18 +247,26 @@ def test_the_replay_parser_loads_no_torch():
     assert out.stdout.strip() == "False"
 
 
-@pytest.mark.skipif(sys.platform != "linux" or len(os.sched_getaffinity(0)) < 2,
-                    reason="needs Linux and two usable cores (the witness runs on the second)")
+two_cores = pytest.mark.skipif(sys.platform != "linux" or len(os.sched_getaffinity(0)) < 2,
+                               reason="needs Linux and two usable cores (the witness runs on the second)")
+
+
+def _s01(study):
+    """The study's run folder loaded, and its participant's interim rows (a paced replay's inputs)."""
+    import pandas as pd
+
+    frame = pd.read_parquet(study["root"] / "exo.parquet")
+    return (load_run(study["run_dir"], alignment=study["root"] / "alignment.json"),
+            frame[frame["participant"] == "S01"].reset_index(drop=True))
+
+
+@two_cores
 def test_a_stall_of_both_cores_is_a_machine_stall_and_one_of_the_loop_alone_is_not(study):
     import signal
 
-    import pandas as pd
-
     from gaittools.runtime import RealtimeReplay
 
-    run = load_run(study["run_dir"], alignment=study["root"] / "alignment.json")
-    frame = pd.read_parquet(study["root"] / "exo.parquet")
-    frame = frame[frame["participant"] == "S01"].reset_index(drop=True)
+    run, frame = _s01(study)
     cores = tuple(sorted(os.sched_getaffinity(0))[:2])
 
     def hook(rep, wk, i):
@@ -287,7 +295,6 @@ def test_a_stall_of_both_cores_is_a_machine_stall_and_one_of_the_loop_alone_is_n
 
 
 def test_spin_keeps_the_inference_core_awake_and_refuses_a_throttled_fifo_priority(study):
-    import pandas as pd
 
     from gaittools.runtime import RealtimeReplay
     from gaittools.runtime.replay import spin_conflict
@@ -299,9 +306,7 @@ def test_spin_keeps_the_inference_core_awake_and_refuses_a_throttled_fifo_priori
             RealtimeReplay(idle="spin", rt_priority=10)
         with pytest.raises(ReplayError, match="timing.rt_priority"):
             timing_settings({"idle": "spin", "rt_priority": 10})
-    run = load_run(study["run_dir"], alignment=study["root"] / "alignment.json")
-    frame = pd.read_parquet(study["root"] / "exo.parquet")
-    frame = frame[frame["participant"] == "S01"].reset_index(drop=True)
+    run, frame = _s01(study)
     # no worker: the predictions cannot depend on when an update came back
     reps = {idle: RealtimeReplay(backend="numpy", worker=None, pacing=True, duration_s=0.8, warmup_s=0.2,
                                  idle=idle, witness=False).run(run, frame) for idle in ("spin", "warm")}
@@ -313,16 +318,12 @@ def test_spin_keeps_the_inference_core_awake_and_refuses_a_throttled_fifo_priori
     np.testing.assert_array_equal(reps["spin"].predictions_, reps["warm"].predictions_)
 
 
-@pytest.mark.skipif(sys.platform != "linux" or len(os.sched_getaffinity(0)) < 2,
-                    reason="needs Linux and two usable cores (the witness runs on the second)")
+@two_cores
 def test_a_replay_that_fails_leaves_no_witness_behind(study):
-    import pandas as pd
 
     from gaittools.runtime import RealtimeReplay
 
-    run = load_run(study["run_dir"], alignment=study["root"] / "alignment.json")
-    frame = pd.read_parquet(study["root"] / "exo.parquet")
-    frame = frame[frame["participant"] == "S01"].reset_index(drop=True)
+    run, frame = _s01(study)
     seen = {}
 
     def hook(rep, wk, i):

@@ -295,7 +295,6 @@ def test_a_stall_of_both_cores_is_a_machine_stall_and_one_of_the_loop_alone_is_n
 
 
 def test_spin_keeps_the_inference_core_awake_and_refuses_a_throttled_fifo_priority(study):
-
     from gaittools.runtime import RealtimeReplay
     from gaittools.runtime.replay import spin_conflict
 
